@@ -1,0 +1,145 @@
+"""Small Protocols for the cell's hardware, and the one default timeout.
+
+Every call is ``async`` and takes an optional ``timeout_s`` (seconds); ``None`` means
+:data:`DEFAULT_TIMEOUT_S`. ``connect()`` and ``close()`` may be called repeatedly. Positions are
+in millimetres, rotations in degrees, at this interface (the units of the PLC's register map).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+DEFAULT_TIMEOUT_S: float = 5.0
+"""The one default timeout for a driver call (seconds)."""
+
+
+class LinkState(str, Enum):
+    """State of a device link, reported in status."""
+
+    DISCONNECTED = "disconnected"
+    CONNECTING = "connecting"
+    CONNECTED = "connected"
+    RECONNECTING = "reconnecting"
+
+
+@dataclass(frozen=True)
+class GantryPosition:
+    """Actual (or target) gantry axis positions. X1/X2 in mm, Y and Z in mm, R in degrees."""
+
+    x1_mm: float
+    x2_mm: float
+    y_mm: float
+    z_mm: float
+    r_deg: float = 0.0
+
+    @property
+    def x_mm(self) -> float:
+        """The synchronized X position (mean of X1 and X2), mm."""
+        return 0.5 * (self.x1_mm + self.x2_mm)
+
+
+@dataclass(frozen=True)
+class GantryStatus:
+    ready: bool
+    busy: bool
+    in_position: bool
+    homed: bool
+    fault: bool
+    estop: bool
+    door_closed: bool
+    alarm_code: int
+    position: GantryPosition
+    link: LinkState = LinkState.CONNECTED
+
+
+@dataclass(frozen=True)
+class ScaraStatus:
+    ready: bool
+    busy: bool
+    in_position: bool
+    homed: bool
+    fault: bool
+    alarm_code: int
+    pose: str | None
+    joints_deg: tuple[float, ...]
+    link: LinkState = LinkState.CONNECTED
+
+
+@dataclass(frozen=True)
+class LaserStatus:
+    laser_on: bool
+    exposure_us: int
+    temperature_c: float
+    error_code: int
+    link: LinkState = LinkState.CONNECTED
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One CCD frame. ``image`` is uint8 or uint16, shape (rows, cols)."""
+
+    image: NDArray[np.uint8] | NDArray[np.uint16]
+    timestamp_s: float
+    exposure_us: int
+    pose: GantryPosition | None = None
+    meta: dict[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Gantry(Protocol):
+    """The gantry robot: X1/X2 synchronized pair, Y, Z and R."""
+
+    async def connect(self, timeout_s: float | None = None) -> None: ...
+    async def close(self) -> None: ...
+    async def home(self, timeout_s: float | None = None) -> None: ...
+    async def move_to(
+        self, x_mm: float, y_mm: float, z_mm: float, r_deg: float = 0.0,
+        timeout_s: float | None = None,
+    ) -> GantryPosition: ...
+    async def stop(self, timeout_s: float | None = None) -> None: ...
+    async def reset(self, timeout_s: float | None = None) -> None: ...
+    async def status(self, timeout_s: float | None = None) -> GantryStatus: ...
+
+
+@runtime_checkable
+class Scara(Protocol):
+    """The SCARA that moves the lower arm through its named poses."""
+
+    async def connect(self, timeout_s: float | None = None) -> None: ...
+    async def close(self) -> None: ...
+    async def home(self, timeout_s: float | None = None) -> None: ...
+    async def move_to_pose(self, pose: str, timeout_s: float | None = None) -> None: ...
+    async def move_joints(
+        self, joints_deg: tuple[float, ...], timeout_s: float | None = None
+    ) -> None: ...
+    async def stop(self, timeout_s: float | None = None) -> None: ...
+    async def reset(self, timeout_s: float | None = None) -> None: ...
+    async def status(self, timeout_s: float | None = None) -> ScaraStatus: ...
+
+
+@runtime_checkable
+class LaserHead(Protocol):
+    """The laser triangulation head (serial)."""
+
+    async def connect(self, timeout_s: float | None = None) -> None: ...
+    async def close(self) -> None: ...
+    async def laser(self, on: bool, timeout_s: float | None = None) -> None: ...
+    async def set_exposure(self, exposure_us: int, timeout_s: float | None = None) -> None: ...
+    async def trigger(self, timeout_s: float | None = None) -> int: ...
+    async def status(self, timeout_s: float | None = None) -> LaserStatus: ...
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """A CCD camera delivering grey frames."""
+
+    async def connect(self, timeout_s: float | None = None) -> None: ...
+    async def close(self) -> None: ...
+    async def grab(
+        self, pose: GantryPosition | None = None, timeout_s: float | None = None
+    ) -> Frame: ...
