@@ -1,0 +1,280 @@
+"""Evaluate one measured part: compensate, best fit, lower-arm construction, U, decision.
+
+Data path (frames and units):
+
+1. raw readings (cell frame, gantry axis readings, mm) -> compensated cell coordinates with the
+   calibration's gantry model (skipped without a calibration);
+2. best fit of the flange points onto their nominals (``kabsch`` | ``simplex`` | ``minimax``),
+   a rigid transform cell -> design;
+3. every reading transformed into the design frame; each lower-arm point is the crossing of
+   the circle through its three transformed pose readings with the plane z = plane_z_mm, the
+   crossing nearest the nominal;
+4. deviation = design-frame position - nominal (mm), per axis;
+5. expanded uncertainty U (k = 2) per axis by Monte Carlo (:mod:`cellctl.evaluation.uncertainty`);
+6. ISO 14253-1 statuses and the part decision (:mod:`cellctl.evaluation.decision`).
+
+:meth:`EvaluationResult.to_json` returns the contract object of ``cellctl evaluate --json``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cellctl.alignment import fit_points
+from cellctl.alignment.result import FitResult
+from cellctl.errors import FitError, MeasurementFileError
+from cellctl.evaluation.decision import DecisionPolicyError, PartDecision, Status, decide_part
+from cellctl.evaluation.program import FIT_METHODS, UNCERTAIN_POLICIES, PartProgram
+from cellctl.evaluation.uncertainty import (
+    DEFAULT_SENSOR_NOISE_MM,
+    UncertaintyResult,
+    monte_carlo_uncertainty,
+    stack_readings,
+)
+from cellctl.geometry.circle import lower_arm_point
+from cellctl.geometry.gantry_model import compensate
+
+if TYPE_CHECKING:
+    from cellctl.calibration.calfile import Calibration
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureResult:
+    """One feature's outcome; vectors are (3,) in the design frame, mm."""
+
+    id: str
+    kind: str
+    nominal_mm: FloatArray
+    measured_mm: FloatArray
+    deviation_mm: FloatArray
+    tolerance_mm: FloatArray
+    uncertainty_mm: FloatArray          # expanded, k = coverage factor
+    axis_status: tuple[Status, Status, Status]
+    status: Status
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "nominal_mm": _floats(self.nominal_mm),
+            "measured_mm": _floats(self.measured_mm),
+            "deviation_mm": _floats(self.deviation_mm),
+            "tolerance_mm": _floats(self.tolerance_mm),
+            "uncertainty_mm": _floats(self.uncertainty_mm),
+            "status": self.status,
+        }
+
+
+def _floats(values: ArrayLike) -> list[Any]:
+    """JSON-safe floats: non-finite values become null (JSON has no NaN)."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim > 1:
+        return [_floats(row) for row in arr]
+    return [float(v) if np.isfinite(v) else None for v in arr]
+
+
+@dataclass(frozen=True, eq=False)
+class EvaluationResult:
+    """The evaluation of one part."""
+
+    decision: PartDecision
+    fit: FitResult
+    features: tuple[FeatureResult, ...]
+    program: PartProgram
+    calibration_name: str | None
+    calibration_checksum: str | None
+    uncertain_policy: str
+    uncertainty: UncertaintyResult | None     # None when U was not evaluated (U = 0 then)
+    compensated_mm: FloatArray                # (N, 3) cell frame, program.measurement_ids order
+    design_frame_mm: FloatArray               # (N, 3) readings transformed into the design frame
+
+    @property
+    def accepted(self) -> bool:
+        return self.decision.decision == "accept"
+
+    def feature(self, feature_id: str) -> FeatureResult:
+        for f in self.features:
+            if f.id == feature_id:
+                return f
+        raise KeyError(feature_id)
+
+    @property
+    def deviations_mm(self) -> FloatArray:
+        """(F, 3) deviations in program order."""
+        return np.array([f.deviation_mm for f in self.features])
+
+    @property
+    def max_abs_deviation_mm(self) -> float:
+        return float(np.max(np.abs(self.deviations_mm)))
+
+    def to_json(self) -> dict[str, Any]:
+        """The contract object (``cellctl evaluate --json``); extra keys only at the top level."""
+        transform = self.fit.transform
+        return {
+            "decision": self.decision.decision,
+            "fit": {
+                "method": self.fit.method,
+                "rms_mm": float(self.fit.rms_mm),
+                "max_mm": float(self.fit.max_mm),
+                "rotation": _floats(transform.rotation),
+                "translation_mm": _floats(transform.translation_mm),
+            },
+            "features": [f.to_json() for f in self.features],
+            "reasons": list(self.decision.reasons),
+            "uncertain_policy": self.uncertain_policy,
+            "program": {
+                "name": self.program.name,
+                "version": self.program.version,
+                "source": self.program.source,
+                "sha256": self.program.sha256,
+            },
+            "calibration": None if self.calibration_name is None else {
+                "name": self.calibration_name,
+                "checksum": self.calibration_checksum,
+            },
+            "compensated": self.calibration_name is not None,
+            "fit_diagnostics": {
+                "iterations": int(self.fit.iterations),
+                "converged": bool(self.fit.converged),
+            },
+            "uncertainty": None if self.uncertainty is None else self.uncertainty.to_json(),
+        }
+
+
+def check_readings(measurements: Mapping[str, ArrayLike], program: PartProgram) -> None:
+    """Every reading the program needs is present, (3,) and finite; nothing else is given."""
+    needed = program.measurement_ids
+    missing = [mid for mid in needed if mid not in measurements]
+    extra = [mid for mid in measurements if mid not in needed]
+    if missing:
+        raise MeasurementFileError(f"readings missing for {', '.join(missing)}")
+    if extra:
+        raise MeasurementFileError(
+            f"readings not in program {program.name!r}: {', '.join(map(str, extra))}"
+        )
+    for mid in needed:
+        value = np.asarray(measurements[mid], dtype=np.float64)
+        if value.shape != (3,) or not np.isfinite(value).all():
+            raise MeasurementFileError(
+                f"reading {mid} must be three finite numbers (mm), got {value.tolist()}"
+            )
+
+
+def evaluate_part(
+    measurements: Mapping[str, ArrayLike],
+    program: PartProgram,
+    calibration: Calibration | None,
+    fit_method: str | None = None,
+    *,
+    uncertain_policy: str | None = None,
+    monte_carlo: bool = True,
+    samples: int | None = None,
+    seed: int | None = None,
+    coverage_factor: float | None = None,
+    sensor_noise_mm: float | None = None,
+) -> EvaluationResult:
+    """Evaluate one part's raw readings (cell frame, mm) against ``program``.
+
+    ``calibration`` None evaluates without compensation. ``fit_method``, ``uncertain_policy``,
+    ``samples``, ``seed`` and ``coverage_factor`` default to the program's defaults;
+    ``sensor_noise_mm`` to the calibration's value (0.02 mm without one). ``monte_carlo=False``
+    skips the uncertainty (U = 0, the decision then uses the bare tolerance; for benchmarks
+    and callers that know what they do). Raises CellctlError subclasses on bad input or an
+    impossible geometric construction.
+    """
+    defaults = program.defaults
+    method = fit_method if fit_method is not None else defaults.fit_method
+    if method not in FIT_METHODS:
+        raise FitError(f"fit method must be one of {', '.join(FIT_METHODS)}, got {method!r}")
+    policy = uncertain_policy if uncertain_policy is not None else defaults.uncertain_policy
+    if policy not in UNCERTAIN_POLICIES:
+        raise DecisionPolicyError(
+            f"uncertain policy must be one of {', '.join(UNCERTAIN_POLICIES)}, got {policy!r}"
+        )
+    check_readings(measurements, program)
+    ids = program.measurement_ids
+    row = {mid: i for i, mid in enumerate(ids)}
+    raw = stack_readings(measurements, program)
+
+    cell = compensate(raw, calibration.gantry) if calibration is not None else raw.copy()
+    flange = program.flange_features
+    fit = fit_points(
+        method,
+        cell[[row[f.id] for f in flange]],
+        np.array([f.nominal_mm for f in flange]),
+    )
+    design = fit.transform.apply(cell)
+
+    measured = np.empty((len(program.features), 3))
+    for i, feature in enumerate(program.features):
+        if feature.kind == "flange_point":
+            measured[i] = design[row[feature.id]]
+        else:
+            p1, p2, p3 = (design[row[pose.id]] for pose in feature.poses)
+            assert feature.plane_z_mm is not None  # guaranteed by the program validator
+            measured[i] = lower_arm_point(p1, p2, p3, feature.plane_z_mm, feature.nominal_mm)
+    nominal = np.array([f.nominal_mm for f in program.features])
+    tolerance = np.array([f.tolerance_mm for f in program.features])
+    deviation = measured - nominal
+
+    uncertainty: UncertaintyResult | None = None
+    if monte_carlo:
+        noise = sensor_noise_mm
+        if noise is None:
+            noise = calibration.sensor_noise_mm if calibration is not None \
+                else DEFAULT_SENSOR_NOISE_MM
+        uncertainty = monte_carlo_uncertainty(
+            measurements, program,
+            calibration.gantry if calibration is not None else None,
+            calibration.covariance if calibration is not None else None,
+            sensor_noise_mm=noise,
+            samples=samples if samples is not None else defaults.monte_carlo_samples,
+            seed=seed if seed is not None else defaults.monte_carlo_seed,
+            coverage_factor=(
+                coverage_factor if coverage_factor is not None else defaults.coverage_factor
+            ),
+        )
+        expanded = uncertainty.expanded_mm
+    else:
+        expanded = np.zeros_like(deviation)
+
+    blockers = [] if fit.converged else [f"the {fit.method} fit did not converge"]
+    part = decide_part(
+        deviation, tolerance, expanded, policy=policy,
+        feature_ids=[f.id for f in program.features], blockers=blockers,
+    )
+    features = tuple(
+        FeatureResult(
+            id=f.id, kind=f.kind, nominal_mm=nominal[i], measured_mm=measured[i],
+            deviation_mm=deviation[i], tolerance_mm=tolerance[i], uncertainty_mm=expanded[i],
+            axis_status=(
+                _status(part.characteristic_status[i, 0]),
+                _status(part.characteristic_status[i, 1]),
+                _status(part.characteristic_status[i, 2]),
+            ),
+            status=part.feature_status[i],
+        )
+        for i, f in enumerate(program.features)
+    )
+    return EvaluationResult(
+        decision=part, fit=fit, features=features, program=program,
+        calibration_name=calibration.name if calibration is not None else None,
+        calibration_checksum=calibration.checksum if calibration is not None else None,
+        uncertain_policy=policy, uncertainty=uncertainty,
+        compensated_mm=cell, design_frame_mm=design,
+    )
+
+
+def _status(value: object) -> Status:
+    text = str(value)
+    if text == "ok":
+        return "ok"
+    if text == "out":
+        return "out"
+    return "uncertain"

@@ -1,0 +1,281 @@
+"""Measurement uncertainty of the deviations by Monte Carlo (GUM Supplement 1), vectorized.
+
+Model: raw axis readings (cell frame, mm) -> gantry compensation (:func:`compensate_array`) ->
+least-squares rigid fit of the flange points onto their nominals (:func:`kabsch_batch`) ->
+every reading transformed into the design frame -> lower-arm points from the circle through
+their three poses cut by z = plane_z_mm (:func:`lower_arm_points_batch`) -> deviations from
+nominal (design frame, mm).
+
+Input quantities drawn for each of M trials (one seeded generator, so the same input always
+reports the same U):
+
+- the free gantry parameters from N(estimate, covariance) of the calibration (the parameters
+  with a positive variance; fixed ones stay at their value). Nothing is drawn without a
+  calibration, without a covariance, or when evaluating without compensation;
+- every raw reading with independent Gaussian sensor noise, sigma = ``sensor_noise_mm`` per
+  axis (the calibration's value; 0.02 mm when there is none).
+
+Output per characteristic: the standard uncertainty u (sample standard deviation over the
+trials) and U = k u. A lower-arm point's z is the plane's height by construction, so its U is 0.
+The fit propagated is always the least-squares fit: for ``kabsch`` and ``simplex`` (whose
+optimum is the same least-squares optimum) this is exact; for ``minimax`` it is an approximation
+(docs/evaluation.md). Diagnostics: the probabilistically symmetric 95 % coverage interval of the
+trials, to compare with +-U around the estimate (a Gaussian output has the half-width close to U
+for k = 2).
+
+Everything is array arithmetic over the trials; there is no Python loop over samples.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cellctl.alignment.kabsch import kabsch_batch
+from cellctl.errors import CellctlError
+from cellctl.evaluation.program import PartProgram
+from cellctl.geometry.circle import lower_arm_points_batch
+from cellctl.geometry.gantry_model import (
+    N_PARAMETERS,
+    PARAMETER_NAMES,
+    GantryParameters,
+    compensate_array,
+)
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_SENSOR_NOISE_MM = 0.02
+DEFAULT_SAMPLES = 2000
+DEFAULT_SEED = 14253
+DEFAULT_COVERAGE_FACTOR = 2.0
+COVERAGE_PROBABILITY = 0.95
+
+
+class UncertaintyError(CellctlError):
+    """The Monte Carlo propagation cannot be set up from the given inputs."""
+
+
+@dataclass(frozen=True, eq=False)
+class UncertaintyResult:
+    """Per-feature, per-axis uncertainty of the deviations (design frame, mm).
+
+    Arrays are (F, 3) in program feature order. ``expanded_mm`` is NaN for a feature whose
+    construction failed in any trial (the decision then rejects the part).
+    """
+
+    feature_ids: tuple[str, ...]
+    standard_mm: FloatArray
+    expanded_mm: FloatArray
+    coverage_factor: float
+    samples: int
+    failed_samples: int
+    seed: int
+    sensor_noise_mm: float
+    sampled_parameters: tuple[str, ...]
+    mean_mm: FloatArray              # mean of the trial deviations
+    interval_low_mm: FloatArray      # 2.5 % quantile of the trial deviations
+    interval_high_mm: FloatArray     # 97.5 % quantile
+
+    def to_json(self) -> dict[str, Any]:
+        """Diagnostics object for the top level of an evaluation's JSON."""
+        half = 0.5 * (self.interval_high_mm - self.interval_low_mm)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(self.expanded_mm > 0, half / self.expanded_mm, np.nan)
+        return {
+            "method": "GUM Supplement 1 Monte Carlo",
+            "propagated_fit": "least squares (kabsch)",
+            "samples": self.samples,
+            "failed_samples": self.failed_samples,
+            "seed": self.seed,
+            "coverage_factor": self.coverage_factor,
+            "sensor_noise_mm": self.sensor_noise_mm,
+            "sampled_parameters": list(self.sampled_parameters),
+            "features": [
+                {
+                    "id": fid,
+                    "standard_uncertainty_mm": _finite_list(self.standard_mm[i]),
+                    "coverage_interval_95_mm": [
+                        _finite_list(self.interval_low_mm[i]),
+                        _finite_list(self.interval_high_mm[i]),
+                    ],
+                    "interval_half_width_over_U": _finite_list(ratio[i]),
+                }
+                for i, fid in enumerate(self.feature_ids)
+            ],
+        }
+
+
+def _finite_list(values: FloatArray) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Index bookkeeping: where each feature's readings sit in the stacked (N, 3) raw array."""
+
+    ids: tuple[str, ...]                       # measurement ids in stacking order
+    flange_rows: NDArray[np.intp]              # rows of the flange readings
+    flange_nominal: FloatArray                 # (n_flange, 3)
+    flange_feature_index: NDArray[np.intp]     # program feature index of each flange row
+    arms: tuple[tuple[int, tuple[int, int, int], float, FloatArray], ...]
+    # (feature index, reading rows of the three poses, plane z, nominal)
+
+
+def _layout(program: PartProgram) -> _Layout:
+    ids = program.measurement_ids
+    row = {mid: i for i, mid in enumerate(ids)}
+    flange = [(i, f) for i, f in enumerate(program.features) if f.kind == "flange_point"]
+    arms = tuple(
+        (
+            i,
+            (row[f.poses[0].id], row[f.poses[1].id], row[f.poses[2].id]),
+            float(f.plane_z_mm if f.plane_z_mm is not None else np.nan),
+            np.asarray(f.nominal_mm, dtype=np.float64),
+        )
+        for i, f in enumerate(program.features) if f.kind == "lower_arm_point"
+    )
+    return _Layout(
+        ids=ids,
+        flange_rows=np.array([row[f.id] for _, f in flange], dtype=np.intp),
+        flange_nominal=np.array([f.nominal_mm for _, f in flange], dtype=np.float64),
+        flange_feature_index=np.array([i for i, _ in flange], dtype=np.intp),
+        arms=arms,
+    )
+
+
+def stack_readings(raw_mm: Mapping[str, ArrayLike], program: PartProgram) -> FloatArray:
+    """The program's readings as one (N, 3) array in ``program.measurement_ids`` order."""
+    missing = [mid for mid in program.measurement_ids if mid not in raw_mm]
+    if missing:
+        raise UncertaintyError(f"readings missing for {', '.join(missing)}")
+    return np.array(
+        [np.asarray(raw_mm[mid], dtype=np.float64).reshape(3) for mid in program.measurement_ids]
+    )
+
+
+def deviations_batch(
+    cell_mm: FloatArray, program: PartProgram, layout: _Layout | None = None,
+) -> FloatArray:
+    """Least-squares-fitted deviations for a batch of compensated readings.
+
+    ``cell_mm`` (M, N, 3): readings in the cell frame, rows in ``program.measurement_ids``
+    order. Returns (M, F, 3) deviations in the design frame (NaN rows where a lower-arm
+    construction fails).
+    """
+    lay = layout if layout is not None else _layout(program)
+    rot, trans = kabsch_batch(cell_mm[:, lay.flange_rows, :], lay.flange_nominal)
+    design = np.matmul(cell_mm, np.swapaxes(rot, 1, 2)) + trans[:, None, :]
+    m = cell_mm.shape[0]
+    out = np.empty((m, len(program.features), 3))
+    out[:, lay.flange_feature_index, :] = design[:, lay.flange_rows, :] - lay.flange_nominal
+    for index, (r1, r2, r3), plane_z, nominal in lay.arms:  # loop over features, not samples
+        point = lower_arm_points_batch(
+            design[:, r1, :], design[:, r2, :], design[:, r3, :], plane_z, nominal,
+        )
+        out[:, index, :] = point - nominal
+    return out
+
+
+def sample_parameters(
+    gantry: GantryParameters, covariance: ArrayLike | None, samples: int,
+    rng: np.random.Generator,
+) -> tuple[FloatArray, tuple[str, ...]]:
+    """Draw (M, 13) parameter vectors from N(estimate, covariance) over the free parameters.
+
+    Free = positive variance. Returns the draws and the names of the sampled parameters. With
+    no covariance every row is the estimate.
+    """
+    mean = gantry.as_vector()
+    draws = np.broadcast_to(mean, (samples, N_PARAMETERS)).copy()
+    if covariance is None:
+        return draws, ()
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape != (N_PARAMETERS, N_PARAMETERS) or not np.isfinite(cov).all():
+        raise UncertaintyError(
+            f"calibration covariance must be a finite {N_PARAMETERS}x{N_PARAMETERS} matrix, "
+            f"got shape {cov.shape}"
+        )
+    free = np.flatnonzero(np.diag(cov) > 0.0)
+    if free.size == 0:
+        return draws, ()
+    sub = 0.5 * (cov[np.ix_(free, free)] + cov[np.ix_(free, free)].T)
+    # eigh rather than Cholesky: a covariance from a nearly rank-deficient Jacobian is PSD with
+    # eigenvalues at rounding level that can come out slightly negative.
+    eigval, eigvec = np.linalg.eigh(sub)
+    scale = float(eigval.max())
+    if eigval.min() < -1e-9 * scale:
+        raise UncertaintyError(
+            "calibration covariance is not positive semi-definite "
+            f"(smallest eigenvalue {eigval.min():.3g}, largest {scale:.3g})"
+        )
+    factor = eigvec * np.sqrt(np.clip(eigval, 0.0, None))
+    draws[:, free] += rng.standard_normal((samples, free.size)) @ factor.T
+    return draws, tuple(PARAMETER_NAMES[i] for i in free)
+
+
+def monte_carlo_uncertainty(
+    raw_mm: Mapping[str, ArrayLike],
+    program: PartProgram,
+    gantry: GantryParameters | None,
+    covariance: ArrayLike | None = None,
+    *,
+    sensor_noise_mm: float = DEFAULT_SENSOR_NOISE_MM,
+    samples: int = DEFAULT_SAMPLES,
+    seed: int = DEFAULT_SEED,
+    coverage_factor: float = DEFAULT_COVERAGE_FACTOR,
+) -> UncertaintyResult:
+    """Propagate calibration and sensor uncertainty to the deviations (GUM S1 Monte Carlo).
+
+    ``raw_mm``: raw readings (cell frame, mm) by measurement id. ``gantry`` None means no
+    compensation (readings used as they are, nothing drawn for the gantry). ``covariance``
+    (13, 13) of the gantry parameters, or None.
+    """
+    if samples < 2:
+        raise UncertaintyError(f"Monte Carlo needs at least 2 samples, got {samples}")
+    if not (np.isfinite(sensor_noise_mm) and sensor_noise_mm >= 0):
+        raise UncertaintyError(f"sensor_noise_mm must be finite and >= 0, got {sensor_noise_mm}")
+    if not (np.isfinite(coverage_factor) and coverage_factor > 0):
+        raise UncertaintyError(f"coverage_factor must be > 0, got {coverage_factor}")
+    rng = np.random.default_rng(seed)
+    raw = stack_readings(raw_mm, program)
+    noisy = raw + rng.standard_normal((samples, *raw.shape)) * sensor_noise_mm
+    sampled: tuple[str, ...] = ()
+    if gantry is None:
+        cell = noisy
+    else:
+        params, sampled = sample_parameters(gantry, covariance, samples, rng)
+        cell = compensate_array(noisy, params[:, None, :], gantry.l0_mm)
+    layout = _layout(program)
+    dev = deviations_batch(cell, program, layout)
+
+    failed_rows: NDArray[np.bool_] = ~np.all(np.isfinite(dev), axis=2)   # (M, F)
+    feature_failed: NDArray[np.bool_] = np.any(failed_rows, axis=0)       # (F,)
+    tail = 0.5 * (1.0 - COVERAGE_PROBABILITY)
+    if feature_failed.any():
+        # Diagnostics from the trials that worked; U itself becomes NaN for those features.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            standard = np.nanstd(dev, axis=0, ddof=1)
+            mean = np.nanmean(dev, axis=0)
+            low, high = np.nanquantile(dev, [tail, 1.0 - tail], axis=0)
+    else:
+        standard = dev.std(axis=0, ddof=1)
+        mean = dev.mean(axis=0)
+        low, high = np.quantile(dev, [tail, 1.0 - tail], axis=0)
+    for index, _, _, _ in layout.arms:
+        standard[index, 2] = 0.0  # z of a lower-arm point is the plane's height by construction
+    expanded = coverage_factor * standard
+    expanded[feature_failed, :] = np.nan
+    return UncertaintyResult(
+        feature_ids=tuple(f.id for f in program.features),
+        standard_mm=standard, expanded_mm=expanded, coverage_factor=float(coverage_factor),
+        samples=samples, failed_samples=int(np.count_nonzero(np.any(failed_rows, axis=1))),
+        seed=seed,
+        sensor_noise_mm=float(sensor_noise_mm), sampled_parameters=sampled,
+        mean_mm=mean, interval_low_mm=low, interval_high_mm=high,
+    )

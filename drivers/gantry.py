@@ -1,0 +1,311 @@
+"""The gantry robot over Modbus TCP: :class:`ModbusGantry` implements :class:`drivers.base.Gantry`.
+
+Register map (``docs/plc-register-map.md``, "Gantry PLC"): the common header (registers 0..9,
+see :mod:`drivers.modbus`), then the actual positions X1, X2, Y, Z, R and the skew X2 - X1 as
+scaled DINT (0.001 mm, R in 0.001 deg). Targets go in the command block as X (the middle of the
+beam, mean of X1 and X2), Y, Z, R. The driver refuses targets outside its soft limits before
+sending anything (:class:`LimitError`), waits for the PLC's DONE + IN_POSITION *and* checks the
+actual positions against the target itself, and watches the X1/X2 skew (:class:`SkewFault`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from drivers.base import GantryPosition, GantryStatus, LinkState
+from drivers.errors import (
+    AxisAlarm,
+    CommandTimeout,
+    HeartbeatLost,
+    LimitError,
+    ProtocolError,
+    SkewFault,
+)
+from drivers.modbus import (
+    COMMON_ALARMS,
+    COUNTS_PER_UNIT,
+    HEADER_COUNT,
+    MAP_VERSION,
+    STATUS_COUNT,
+    AlarmInfo,
+    Command,
+    CommandParams,
+    Deadline,
+    HandshakeDriver,
+    LinkConfig,
+    ModbusLink,
+    StatusBit,
+    StatusHeader,
+    check_reserved,
+    check_words,
+    decode_dint,
+    decode_header,
+    encode_dint,
+    encode_header,
+    to_counts,
+)
+
+GANTRY_MAP_ID = 0x4743
+"""MAP_ID of the gantry PLC ("GC")."""
+GANTRY_DEVICE_ID = 1
+"""Default Modbus unit id of the gantry PLC."""
+
+AXES = ("X1", "X2", "Y", "Z", "R")
+
+GANTRY_ALARMS: dict[int, AlarmInfo] = {
+    **{101 + i: AlarmInfo(101 + i, f"{a} drive fault", AxisAlarm) for i, a in enumerate(AXES)},
+    **{111 + i: AlarmInfo(111 + i, f"{a} following error (not in position)", AxisAlarm)
+       for i, a in enumerate(AXES)},
+    **{121 + i: AlarmInfo(121 + i, f"{a} hard limit switch", AxisAlarm)
+       for i, a in enumerate(AXES)},
+    130: AlarmInfo(130, "X1/X2 skew beyond the PLC's limit", SkewFault),
+    140: AlarmInfo(140, "homing failed (reference switch not found)", AxisAlarm),
+    **COMMON_ALARMS,
+}
+
+
+@dataclass(frozen=True)
+class GantryFrame:
+    """One decoded gantry status block. Positions in counts (0.001 mm, R 0.001 deg)."""
+
+    header: StatusHeader
+    x1: int
+    x2: int
+    y: int
+    z: int
+    r: int
+    skew: int
+
+    @property
+    def position(self) -> GantryPosition:
+        k = COUNTS_PER_UNIT
+        return GantryPosition(self.x1 / k, self.x2 / k, self.y / k, self.z / k, self.r / k)
+
+    @property
+    def skew_mm(self) -> float:
+        """X2 - X1 (mm)."""
+        return self.skew / COUNTS_PER_UNIT
+
+    def to_status(self, link: LinkState = LinkState.CONNECTED) -> GantryStatus:
+        h = self.header
+        live = link is LinkState.CONNECTED
+        return GantryStatus(
+            ready=live and h.has(StatusBit.READY),
+            busy=h.has(StatusBit.BUSY),
+            in_position=live and h.has(StatusBit.IN_POSITION),
+            homed=h.has(StatusBit.HOMED),
+            fault=h.has(StatusBit.FAULT),
+            estop=h.has(StatusBit.ESTOP),
+            door_closed=h.has(StatusBit.DOOR_CLOSED),
+            alarm_code=h.alarm_code,
+            position=self.position,
+            link=link,
+        )
+
+
+def decode_gantry_status(words: Sequence[int]) -> GantryFrame:
+    """Decode the 24-register status block; any inconsistency is a :class:`ProtocolError`."""
+    what = "gantry status"
+    w = check_words(words, STATUS_COUNT, what)
+    header = decode_header(w[:HEADER_COUNT], map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS,
+                           what=what)
+    x1, x2, y, z, r, skew = (decode_dint(w[i:i + 2]) for i in range(10, 22, 2))
+    if skew != x2 - x1:
+        raise ProtocolError(f"{what}: SKEW {skew} counts but X2 - X1 = {x2 - x1} counts")
+    check_reserved(w[22:], 22, what)
+    return GantryFrame(header, x1, x2, y, z, r, skew)
+
+
+def encode_gantry_status(frame: GantryFrame) -> list[int]:
+    """The 24 registers of a status block (used by the simulated PLC)."""
+    regs = encode_header(frame.header)
+    for v in (frame.x1, frame.x2, frame.y, frame.z, frame.r, frame.skew):
+        regs += encode_dint(v)
+    return [*regs, 0, 0]
+
+
+@dataclass(frozen=True)
+class SoftLimits:
+    """Allowed target ranges (min, max): X, Y, Z in mm, R in degrees."""
+
+    x_mm: tuple[float, float] = (0.0, 2500.0)
+    y_mm: tuple[float, float] = (0.0, 2000.0)
+    z_mm: tuple[float, float] = (-800.0, 0.0)
+    r_deg: tuple[float, float] = (-180.0, 180.0)
+
+    def __post_init__(self) -> None:
+        for name in ("x_mm", "y_mm", "z_mm", "r_deg"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"SoftLimits.{name} must be finite (min, max) with min < max")
+
+    def ranges(self) -> tuple[tuple[float, float], ...]:
+        return (self.x_mm, self.y_mm, self.z_mm, self.r_deg)
+
+    def check(self, target: Sequence[float]) -> None:
+        """Raise LimitError naming the first axis whose target is outside its range."""
+        for name, value, (lo, hi) in zip(("x_mm", "y_mm", "z_mm", "r_deg"), target,
+                                         self.ranges(), strict=True):
+            if not math.isfinite(value):
+                raise LimitError(f"gantry target {name}={value!r} is not a finite number")
+            if not lo <= value <= hi:
+                raise LimitError(
+                    f"gantry target {name}={value} outside the soft limits [{lo}, {hi}]; "
+                    "nothing was sent"
+                )
+
+
+class ModbusGantry(HandshakeDriver[GantryFrame]):
+    """The gantry PLC over Modbus TCP (pymodbus async client).
+
+    ``host``/``port``/``device_id`` locate the PLC. ``soft_limits`` are checked before any
+    target is sent. A move is in position when the PLC reports DONE + IN_POSITION, not BUSY,
+    *and* the actual X (mean of X1 and X2), Y, Z are within ``tolerance_mm`` of the target and
+    R within ``tolerance_deg``; |X2 - X1| above ``max_skew_mm`` stops the gantry and raises
+    :class:`SkewFault`. Times in seconds: every call takes ``timeout_s`` (None = the default
+    constant); ``request_timeout_s`` bounds one Modbus request; the PLC heartbeat must change
+    within ``watchdog_s``; the driver writes its own every ``heartbeat_period_s``.
+    """
+
+    device = "gantry"
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        device_id: int = GANTRY_DEVICE_ID,
+        soft_limits: SoftLimits | None = None,
+        max_skew_mm: float = 0.5,
+        tolerance_mm: float = 0.01,
+        tolerance_deg: float = 0.01,
+        speed_pct: int = 100,
+        request_timeout_s: float = 0.5,
+        connect_timeout_s: float = 1.0,
+        heartbeat_period_s: float = 0.1,
+        watchdog_s: float = 1.0,
+        backoff_initial_s: float = 0.05,
+        backoff_max_s: float = 2.0,
+        poll_period_s: float = 0.005,
+        ack_timeout_s: float = 0.5,
+    ) -> None:
+        if not 1 <= speed_pct <= 100:
+            raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
+        for name, value in (("max_skew_mm", max_skew_mm), ("tolerance_mm", tolerance_mm),
+                            ("tolerance_deg", tolerance_deg)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        link = ModbusLink(LinkConfig(
+            host=host, port=port, device_id=device_id, name="gantry PLC",
+            request_timeout_s=request_timeout_s, connect_timeout_s=connect_timeout_s,
+            heartbeat_period_s=heartbeat_period_s, peer_watchdog_s=watchdog_s,
+            backoff_initial_s=backoff_initial_s, backoff_max_s=backoff_max_s,
+            identity=(GANTRY_MAP_ID, MAP_VERSION),
+        ))
+        super().__init__(link, poll_period_s=poll_period_s, ack_timeout_s=ack_timeout_s)
+        self.soft_limits = soft_limits or SoftLimits()
+        self.max_skew_mm = max_skew_mm
+        self.tolerance_mm = tolerance_mm
+        self.tolerance_deg = tolerance_deg
+        self.speed_pct = speed_pct
+
+    def _decode(self, words: Sequence[int]) -> GantryFrame:
+        return decode_gantry_status(words)
+
+    def _header(self, status: GantryFrame) -> StatusHeader:
+        return status.header
+
+    def _alarm(self, code: int) -> AlarmInfo:
+        return GANTRY_ALARMS[code]
+
+    def _check_skew(self, status: GantryFrame) -> None:
+        if abs(status.skew_mm) > self.max_skew_mm:
+            raise SkewFault(
+                f"gantry: X1/X2 skew {status.skew_mm:+.3f} mm exceeds {self.max_skew_mm} mm "
+                f"(X1 {status.x1 / COUNTS_PER_UNIT:.3f}, X2 {status.x2 / COUNTS_PER_UNIT:.3f})"
+            )
+
+    def _at(self, status: GantryFrame, target: Sequence[float]) -> bool:
+        """The PLC says in position and the actual positions agree with ``target``."""
+        h = status.header
+        if not h.has(StatusBit.IN_POSITION) or h.has(StatusBit.BUSY):
+            return False
+        p = status.position
+        errors = (p.x_mm - target[0], p.y_mm - target[1], p.z_mm - target[2])
+        return (all(abs(e) <= self.tolerance_mm for e in errors)
+                and abs(p.r_deg - target[3]) <= self.tolerance_deg)
+
+    async def status(self, timeout_s: float | None = None) -> GantryStatus:
+        """A fresh status read. Raises on a down link, bad data or a lost PLC heartbeat."""
+        frame = await self._read(Deadline(timeout_s))
+        return frame.to_status()
+
+    def last_status(self) -> GantryStatus | None:
+        """The last status read (no I/O), with the link's current state; None before any read.
+
+        ``ready`` and ``in_position`` are False unless the link is connected.
+        """
+        return None if self._last is None else self._last.to_status(self.link.state)
+
+    async def home(self, timeout_s: float | None = None) -> None:
+        """Home all axes (Z first, then X1/X2, Y, R). Homing takes seconds: pass a timeout."""
+        deadline = Deadline(timeout_s)
+        await self._locked(deadline)
+        try:
+            word, frame = await self._issue(
+                Command.HOME, CommandParams(speed_pct=self.speed_pct), deadline,
+                lambda s: self._check_can_move(s, "HOME", need_homed=False),
+            )
+            await self._wait(
+                word, frame, deadline, "HOME",
+                lambda s: s.header.has(StatusBit.HOMED) and not s.header.has(StatusBit.BUSY),
+            )
+        finally:
+            self._lock.release()
+
+    async def move_to(
+        self, x_mm: float, y_mm: float, z_mm: float, r_deg: float = 0.0,
+        timeout_s: float | None = None,
+    ) -> GantryPosition:
+        """Move to an absolute target and return the actual position once in position.
+
+        ``x_mm`` is the middle of the beam (mean of X1 and X2). Raises LimitError (nothing
+        sent) outside the soft limits; EmergencyStop, InterlockOpen, AxisAlarm, SkewFault,
+        HeartbeatLost, NotConnectedError as they happen; CommandTimeout if not in position
+        within the timeout (the gantry is then stopped).
+        """
+        target = (float(x_mm), float(y_mm), float(z_mm), float(r_deg))
+        self.soft_limits.check(target)
+        counts = (to_counts(target[0], "x_mm"), to_counts(target[1], "y_mm"),
+                  to_counts(target[2], "z_mm"), to_counts(target[3], "r_deg"))
+        deadline = Deadline(timeout_s)
+        await self._locked(deadline)
+        try:
+            word, frame = await self._issue(
+                Command.MOVE_ABS, CommandParams(counts, self.speed_pct), deadline,
+                lambda s: self._check_can_move(s, "MOVE_ABS", need_homed=True),
+            )
+            try:
+                frame = await self._wait(
+                    word, frame, deadline, "MOVE_ABS", lambda s: self._at(s, target),
+                    self._check_skew,
+                )
+            except CommandTimeout as exc:
+                await self._stop_quietly()
+                last = self._last
+                if last is None:
+                    raise
+                p = last.position
+                raise CommandTimeout(
+                    f"{exc}; last actual X {p.x_mm:.3f} Y {p.y_mm:.3f} Z {p.z_mm:.3f} "
+                    f"R {p.r_deg:.3f}, target {target}, PLC IN_POSITION="
+                    f"{int(last.header.has(StatusBit.IN_POSITION))}"
+                ) from exc
+            except (SkewFault, HeartbeatLost):
+                await self._stop_quietly()
+                raise
+            return frame.position
+        finally:
+            self._lock.release()

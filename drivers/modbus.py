@@ -1,0 +1,966 @@
+"""Shared Modbus TCP plumbing for the cell's motion devices (gantry PLC, SCARA controller).
+
+Three layers, all documented register by register in ``docs/plc-register-map.md``:
+
+* **Codec**: 32-bit values in two holding registers, *high word first* (big-endian words and
+  bytes, "ABCD"); positions as scaled DINT in 0.001 mm / 0.001 deg (:data:`COUNTS_PER_UNIT`).
+  The common status header (map id, version, heartbeat, status word, alarm, command echo,
+  result, reason) and its consistency rules; anything inconsistent is a :class:`ProtocolError`.
+* **Link** (:class:`ModbusLink`): pymodbus's async TCP client with an explicit request timeout,
+  ``retries=0`` and pymodbus's own reconnect disabled. A dropped link fails the pending request
+  at once (``NotConnectedError``), a silent peer after the request timeout (``CommandTimeout``);
+  either takes the link down, and a supervisor task reconnects with exponential backoff
+  (reported as :attr:`LinkState.RECONNECTING`). Nothing is ever re-sent after a reconnect: a
+  request that failed raised, and only the heartbeat is written by the link itself. The same
+  task writes the host heartbeat and watches the peer's heartbeat (``HeartbeatLost``).
+* **Handshake** (:class:`HandshakeDriver`): command word with a toggle bit, echo acknowledge,
+  result and reason words, polling for completion. The gantry and SCARA drivers build on it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import math
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Generic, Literal, TypeVar
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+from pymodbus.pdu import ModbusPDU
+
+from drivers.base import DEFAULT_TIMEOUT_S, LinkState
+from drivers.errors import (
+    CommandTimeout,
+    DeviceFault,
+    DriverError,
+    EmergencyStop,
+    HeartbeatLost,
+    InterlockOpen,
+    LimitError,
+    NotConnectedError,
+    ProtocolError,
+)
+
+# --------------------------------------------------------------------------------------------
+# Codec
+# --------------------------------------------------------------------------------------------
+
+WORD_ORDER: Literal["big"] = "big"
+"""Word order of every 32-bit value: the register at the lower address holds the high word."""
+
+COUNTS_PER_UNIT: int = 1000
+"""Scaled DINT resolution: 1 count = 0.001 mm (linear axes) or 0.001 deg (rotary axes)."""
+
+DINT_MIN, DINT_MAX = -(2**31), 2**31 - 1
+_DT = AsyncModbusTcpClient.DATATYPE
+
+
+def check_words(words: Sequence[int], count: int, what: str) -> list[int]:
+    """``words`` as a list of exactly ``count`` 16-bit register values, else ProtocolError."""
+    if len(words) != count:
+        raise ProtocolError(f"{what}: expected {count} registers, got {len(words)}")
+    out = [int(w) for w in words]
+    for i, w in enumerate(out):
+        if not 0 <= w <= 0xFFFF:
+            raise ProtocolError(f"{what}: register {i} value {w} is not a 16-bit word")
+    return out
+
+
+def encode_dint(value: int) -> list[int]:
+    """A signed 32-bit integer as two registers, high word first."""
+    if not DINT_MIN <= value <= DINT_MAX:
+        raise LimitError(f"{value} does not fit a DINT (32-bit signed)")
+    return AsyncModbusTcpClient.convert_to_registers(int(value), _DT.INT32, word_order=WORD_ORDER)
+
+
+def decode_dint(words: Sequence[int]) -> int:
+    """Two registers (high word first) as a signed 32-bit integer."""
+    w = check_words(words, 2, "DINT")
+    value = AsyncModbusTcpClient.convert_from_registers(w, _DT.INT32, word_order=WORD_ORDER)
+    assert isinstance(value, int)
+    return value
+
+
+def encode_real32(value: float) -> list[int]:
+    """An IEEE-754 single as two registers, high word first. Non-finite values are refused."""
+    if not math.isfinite(value):
+        raise LimitError(f"REAL32 value must be finite, got {value!r}")
+    return AsyncModbusTcpClient.convert_to_registers(
+        float(value), _DT.FLOAT32, word_order=WORD_ORDER
+    )
+
+
+def decode_real32(words: Sequence[int]) -> float:
+    """Two registers (high word first) as an IEEE-754 single; NaN/inf is a ProtocolError."""
+    w = check_words(words, 2, "REAL32")
+    value = AsyncModbusTcpClient.convert_from_registers(w, _DT.FLOAT32, word_order=WORD_ORDER)
+    assert isinstance(value, float)
+    if not math.isfinite(value):
+        raise ProtocolError(f"REAL32 registers {w} are not a finite number")
+    return value
+
+
+def to_counts(value: float, what: str) -> int:
+    """mm or degrees to scaled DINT counts (0.001 unit), rounded to nearest."""
+    if not math.isfinite(value):
+        raise LimitError(f"{what}: {value!r} is not a finite number")
+    counts = round(value * COUNTS_PER_UNIT)
+    if not DINT_MIN <= counts <= DINT_MAX:
+        raise LimitError(f"{what}: {value} does not fit the scaled DINT range")
+    return counts
+
+
+def encode_fixed(value: float, what: str) -> list[int]:
+    """mm or degrees as a scaled DINT (0.001 unit) in two registers."""
+    return encode_dint(to_counts(value, what))
+
+
+def decode_fixed(words: Sequence[int]) -> float:
+    """A scaled DINT (0.001 unit) in two registers as mm or degrees."""
+    return decode_dint(words) / COUNTS_PER_UNIT
+
+
+# --------------------------------------------------------------------------------------------
+# Register map shared by both devices (addresses and codes: docs/plc-register-map.md)
+# --------------------------------------------------------------------------------------------
+
+STATUS_ADDRESS = 0
+"""First register of the status area (PLC -> driver, read-only)."""
+STATUS_COUNT = 24
+"""Registers in the status area; read in one request (the PLC updates it in one scan)."""
+HEADER_COUNT = 10
+"""The common header: registers 0..9 of the status area."""
+
+HOST_HEARTBEAT_ADDRESS = 100
+"""Driver -> PLC heartbeat counter (written alone, FC6)."""
+COMMAND_ADDRESS = 101
+"""First register of the command block (targets, speed, pose, command word; one FC16)."""
+COMMAND_COUNT = 11
+CMD_WORD_ADDRESS = COMMAND_ADDRESS + COMMAND_COUNT - 1  # 111, written last in the block
+
+MAP_VERSION = 1
+
+TOGGLE_BIT = 0x8000
+CMD_CODE_MASK = 0x00FF
+CMD_RESERVED_MASK = 0x7F00
+
+
+class StatusBit(enum.IntFlag):
+    """Bits of STATUS_WORD (register 3). Bits 9..15 are reserved and always 0."""
+
+    READY = 1 << 0
+    BUSY = 1 << 1
+    IN_POSITION = 1 << 2
+    HOMED = 1 << 3
+    FAULT = 1 << 4
+    ESTOP = 1 << 5
+    DOOR_CLOSED = 1 << 6
+    HOST_LINK_OK = 1 << 7
+    HOMING = 1 << 8
+
+
+STATUS_RESERVED_MASK = 0xFFFF & ~sum(int(b) for b in StatusBit)
+
+
+class Command(enum.IntEnum):
+    """Command codes (CMD_WORD bits 0..7)."""
+
+    NOP = 0
+    HOME = 1
+    MOVE_ABS = 2
+    STOP = 3
+    RESET = 4
+    MOVE_POSE = 5
+
+
+class CommandResult(enum.IntEnum):
+    """CMD_RESULT (register 6): the state of the command in CMD_ECHO."""
+
+    NONE = 0
+    BUSY = 1
+    DONE = 2
+    REJECTED = 3
+    ABORTED = 4
+
+
+class Reason(enum.IntEnum):
+    """CMD_REASON (register 7): why the command in CMD_ECHO was rejected or aborted."""
+
+    NONE = 0
+    UNKNOWN_COMMAND = 1
+    INVALID_PARAMETER = 2
+    TARGET_OUT_OF_LIMITS = 3
+    NOT_HOMED = 4
+    BUSY = 5
+    FAULT_ACTIVE = 6
+    ESTOP = 7
+    DOOR_OPEN = 8
+    CAUSE_PERSISTS = 9
+    STOPPED = 10
+    ALARM = 11
+    HOST_WATCHDOG = 12
+
+
+REASON_TEXT: dict[Reason, str] = {
+    Reason.NONE: "no reason",
+    Reason.UNKNOWN_COMMAND: "unknown command code",
+    Reason.INVALID_PARAMETER: "invalid parameter (speed, pose number or reserved bits)",
+    Reason.TARGET_OUT_OF_LIMITS: "target outside the controller's soft limits",
+    Reason.NOT_HOMED: "axes not homed",
+    Reason.BUSY: "a motion is already running",
+    Reason.FAULT_ACTIVE: "an alarm is latched (reset first)",
+    Reason.ESTOP: "emergency stop",
+    Reason.DOOR_OPEN: "cell door open",
+    Reason.CAUSE_PERSISTS: "the alarm's cause is still present",
+    Reason.STOPPED: "stopped by a STOP command",
+    Reason.ALARM: "stopped by an alarm",
+    Reason.HOST_WATCHDOG: "host heartbeat not seen (controller watchdog)",
+}
+
+
+@dataclass(frozen=True)
+class AlarmInfo:
+    """An alarm code, its text and the driver exception it raises."""
+
+    code: int
+    text: str
+    error: type[DriverError]
+
+
+ALARM_ESTOP = 201
+ALARM_DOOR = 202
+ALARM_HOST_WATCHDOG = 210
+
+COMMON_ALARMS: dict[int, AlarmInfo] = {
+    ALARM_ESTOP: AlarmInfo(ALARM_ESTOP, "emergency stop", EmergencyStop),
+    ALARM_DOOR: AlarmInfo(ALARM_DOOR, "cell door opened during motion", InterlockOpen),
+    ALARM_HOST_WATCHDOG: AlarmInfo(
+        ALARM_HOST_WATCHDOG, "host heartbeat lost (controller watchdog expired)", HeartbeatLost
+    ),
+}
+
+
+def alarm_error(device: str, info: AlarmInfo) -> DriverError:
+    """The exception for an alarm, carrying its code."""
+    message = f"{device}: alarm {info.code}: {info.text}"
+    if issubclass(info.error, DeviceFault):
+        return info.error(message, code=info.code)
+    return info.error(message)
+
+
+def command_word(code: Command, toggle: bool) -> int:
+    return (TOGGLE_BIT if toggle else 0) | int(code)
+
+
+def parse_command_word(word: int, what: str = "command word") -> tuple[Command, bool]:
+    """(code, toggle) of a command word; reserved bits or an unknown code are a ProtocolError."""
+    if word & CMD_RESERVED_MASK:
+        raise ProtocolError(f"{what} 0x{word:04X} has reserved bits 8..14 set")
+    try:
+        code = Command(word & CMD_CODE_MASK)
+    except ValueError:
+        raise ProtocolError(f"{what} 0x{word:04X}: unknown command code {word & 0xFF}") from None
+    return code, bool(word & TOGGLE_BIT)
+
+
+@dataclass(frozen=True)
+class StatusHeader:
+    """The common header of a status block (registers 0..9)."""
+
+    map_id: int
+    map_version: int
+    heartbeat: int
+    bits: StatusBit
+    alarm_code: int
+    cmd_echo: int
+    cmd_result: CommandResult
+    cmd_reason: Reason
+    host_heartbeat_echo: int
+
+    def has(self, bit: StatusBit) -> bool:
+        return bool(self.bits & bit)
+
+
+def decode_header(
+    words: Sequence[int], *, map_id: int, alarms: Mapping[int, AlarmInfo], what: str
+) -> StatusHeader:
+    """Decode and check registers 0..9. Every rule broken is a ProtocolError naming it."""
+    w = check_words(words, HEADER_COUNT, what)
+    if w[0] != map_id:
+        raise ProtocolError(f"{what}: MAP_ID 0x{w[0]:04X}, expected 0x{map_id:04X} (wrong device?)")
+    if w[1] != MAP_VERSION:
+        raise ProtocolError(f"{what}: MAP_VERSION {w[1]}, this driver speaks {MAP_VERSION}")
+    if w[3] & STATUS_RESERVED_MASK:
+        raise ProtocolError(f"{what}: STATUS_WORD 0x{w[3]:04X} has reserved bits set")
+    bits = StatusBit(w[3])
+    alarm = w[4]
+    if alarm and alarm not in alarms:
+        raise ProtocolError(f"{what}: unknown ALARM_CODE {alarm}")
+    fault = bool(bits & StatusBit.FAULT)
+    if fault != (alarm != 0):
+        raise ProtocolError(f"{what}: FAULT={int(fault)} disagrees with ALARM_CODE={alarm}")
+    rules = (
+        (StatusBit.ESTOP, StatusBit.FAULT, "ESTOP without FAULT"),
+        (StatusBit.HOMING, StatusBit.BUSY, "HOMING without BUSY"),
+        (StatusBit.IN_POSITION, StatusBit.HOMED, "IN_POSITION without HOMED"),
+    )
+    for bit, needs, text in rules:
+        if bits & bit and not bits & needs:
+            raise ProtocolError(f"{what}: {text}")
+    if bits & StatusBit.IN_POSITION and bits & StatusBit.BUSY:
+        raise ProtocolError(f"{what}: IN_POSITION together with BUSY")
+    if bits & StatusBit.READY:
+        blockers = StatusBit.FAULT | StatusBit.ESTOP | StatusBit.BUSY
+        if bits & blockers or not bits & StatusBit.DOOR_CLOSED or not bits & StatusBit.HOST_LINK_OK:
+            raise ProtocolError(f"{what}: READY with a fault, e-stop, open door, lost host "
+                                "link or a running motion")
+    parse_command_word(w[5], f"{what}: CMD_ECHO")
+    try:
+        result = CommandResult(w[6])
+        reason = Reason(w[7])
+    except ValueError:
+        raise ProtocolError(f"{what}: CMD_RESULT {w[6]} / CMD_REASON {w[7]} out of range") from None
+    failed = result in (CommandResult.REJECTED, CommandResult.ABORTED)
+    if failed != (reason != Reason.NONE):
+        raise ProtocolError(f"{what}: CMD_RESULT {result.name} with CMD_REASON {reason.name}")
+    if result == CommandResult.BUSY and not bits & StatusBit.BUSY:
+        raise ProtocolError(f"{what}: CMD_RESULT BUSY but STATUS_WORD not BUSY")
+    if w[9] != 0:
+        raise ProtocolError(f"{what}: reserved register 9 is {w[9]}, expected 0")
+    return StatusHeader(
+        map_id=w[0], map_version=w[1], heartbeat=w[2], bits=bits, alarm_code=alarm,
+        cmd_echo=w[5], cmd_result=result, cmd_reason=reason, host_heartbeat_echo=w[8],
+    )
+
+
+def encode_header(h: StatusHeader) -> list[int]:
+    return [
+        h.map_id, h.map_version, h.heartbeat, int(h.bits), h.alarm_code, h.cmd_echo,
+        int(h.cmd_result), int(h.cmd_reason), h.host_heartbeat_echo, 0,
+    ]
+
+
+def check_reserved(words: Sequence[int], start: int, what: str) -> None:
+    """Reserved registers must read 0 (a non-zero value means a different map)."""
+    for i, w in enumerate(words):
+        if w:
+            raise ProtocolError(f"{what}: reserved register {start + i} is {w}, expected 0")
+
+
+# --------------------------------------------------------------------------------------------
+# Link
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Where a device is and how the link treats it (seconds throughout).
+
+    ``request_timeout_s``: one Modbus request; no reply within it means the peer is silent
+    and the link is taken down and reconnected. ``heartbeat_period_s``: host heartbeat write
+    and peer heartbeat read. ``peer_watchdog_s``: the peer's heartbeat must change within it.
+    ``backoff_initial_s``/``backoff_max_s``: reconnect delays, doubling after each failure.
+    ``identity``: expected registers at ``identity_address`` (map id, version), checked at
+    every (re)connect.
+    """
+
+    host: str
+    port: int
+    device_id: int
+    name: str = "modbus"
+    request_timeout_s: float = 0.5
+    connect_timeout_s: float = 1.0
+    heartbeat_period_s: float = 0.1
+    peer_watchdog_s: float = 1.0
+    backoff_initial_s: float = 0.05
+    backoff_max_s: float = 2.0
+    identity_address: int = STATUS_ADDRESS
+    identity: tuple[int, ...] = ()
+    host_heartbeat_address: int = HOST_HEARTBEAT_ADDRESS
+    peer_heartbeat_address: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("request_timeout_s", "connect_timeout_s", "heartbeat_period_s",
+                     "peer_watchdog_s", "backoff_initial_s", "backoff_max_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"LinkConfig.{name} must be a positive number, got {value!r}")
+        if self.peer_watchdog_s <= self.heartbeat_period_s:
+            raise ValueError("LinkConfig.peer_watchdog_s must exceed heartbeat_period_s")
+        if not 0 <= self.device_id <= 255:
+            raise ValueError(f"LinkConfig.device_id must be 0..255, got {self.device_id}")
+
+
+_Op = Callable[[AsyncModbusTcpClient], Awaitable[ModbusPDU]]
+
+
+class ModbusLink:
+    """One supervised Modbus TCP connection (see the module docstring for the behaviour)."""
+
+    def __init__(self, config: LinkConfig) -> None:
+        self.config = config
+        self._state = LinkState.DISCONNECTED
+        self._client: AsyncModbusTcpClient | None = None
+        self._drop: asyncio.Future[None] | None = None
+        self._down_error: DriverError = NotConnectedError(f"{config.name}: not connected")
+        self._supervisor: asyncio.Task[None] | None = None
+        self._wake = asyncio.Event()
+        self._up = asyncio.Event()
+        self._backoff = config.backoff_initial_s
+        self._host_hb = 0
+        self._peer_hb: int | None = None
+        self._peer_hb_changed = 0.0
+        self.epoch = 0
+        """Incremented at every successful (re)connect."""
+        self.reconnect_attempts = 0
+        """Failed reconnect attempts since the link went down."""
+
+    # -- state ---------------------------------------------------------------------------
+
+    @property
+    def state(self) -> LinkState:
+        return self._state
+
+    @property
+    def backoff_s(self) -> float:
+        """Delay before the next reconnect attempt (while RECONNECTING)."""
+        return self._backoff
+
+    @property
+    def last_error(self) -> DriverError:
+        """Why the link is (or was last) down."""
+        return self._down_error
+
+    def _down(self) -> DriverError:
+        """A fresh exception of the same kind as the one that took the link down."""
+        err = self._down_error
+        suffix = "" if self._state is LinkState.DISCONNECTED else " (reconnecting)"
+        return type(err)(f"{err}{suffix}")
+
+    # -- connect / close -----------------------------------------------------------------
+
+    async def connect(self, timeout_s: float | None = None) -> None:
+        """Open the link (one attempt), or wait for the supervisor to restore it."""
+        timeout = DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s
+        if self._state is LinkState.CONNECTED:
+            return
+        if self._supervisor is not None:
+            self._backoff = 0.0
+            self._wake.set()
+            try:
+                await asyncio.wait_for(self._up.wait(), timeout)
+            except TimeoutError:
+                raise self._down() from None
+            return
+        self._state = LinkState.CONNECTING
+        try:
+            await self._open(min(timeout, self.config.connect_timeout_s))
+        except BaseException:
+            self._state = LinkState.DISCONNECTED
+            raise
+        self._supervisor = asyncio.create_task(
+            self._supervise(), name=f"{self.config.name} link supervisor"
+        )
+
+    async def close(self) -> None:
+        """Close the link and stop the supervisor. Safe to call repeatedly."""
+        task, self._supervisor = self._supervisor, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._close_client(NotConnectedError(f"{self.config.name}: closed"))
+        self._state = LinkState.DISCONNECTED
+        self._down_error = NotConnectedError(f"{self.config.name}: not connected")
+        self._up.clear()
+
+    async def _open(self, timeout_s: float) -> None:
+        cfg = self.config
+        drop: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+        def on_connect(up: bool) -> None:
+            # pymodbus leaves a pending request waiting for its timeout when the peer closes
+            # the link; this callback fails it at once.
+            if up:
+                return
+            if self._drop is drop:
+                self._mark_down(NotConnectedError(f"{cfg.name}: link dropped by the peer"))
+            elif not drop.done():
+                drop.set_result(None)
+
+        client = AsyncModbusTcpClient(
+            cfg.host, port=cfg.port, name=cfg.name,
+            timeout=min(cfg.request_timeout_s, timeout_s), retries=0, reconnect_delay=0,
+            trace_connect=on_connect,
+        )
+        try:
+            ok = await asyncio.wait_for(client.connect(), timeout_s)
+        except TimeoutError:
+            ok = False
+        if not ok:
+            client.close()
+            raise NotConnectedError(
+                f"{cfg.name}: cannot connect to {cfg.host}:{cfg.port} "
+                f"(refused or no answer within {timeout_s:.3g} s)"
+            )
+        try:
+            if cfg.identity:
+                words = await self._request(
+                    client, drop, _read(cfg.identity_address, len(cfg.identity), cfg.device_id),
+                    cfg.request_timeout_s, what="identity",
+                )
+                got = tuple(words.registers)
+                if got != cfg.identity:
+                    raise ProtocolError(
+                        f"{cfg.name}: identity registers {got} at {cfg.identity_address}, "
+                        f"expected {cfg.identity} (wrong device or register map)"
+                    )
+            hb = await self._request(
+                client, drop, _read(cfg.host_heartbeat_address, 1, cfg.device_id),
+                cfg.request_timeout_s, what="host heartbeat",
+            )
+            self._host_hb = (check_words(hb.registers, 1, "host heartbeat")[0] + 1) & 0xFFFF
+            await self._request(
+                client, drop, _write1(cfg.host_heartbeat_address, self._host_hb, cfg.device_id),
+                cfg.request_timeout_s, what="host heartbeat",
+            )
+            peer = await self._request(
+                client, drop, _read(cfg.peer_heartbeat_address, 1, cfg.device_id),
+                cfg.request_timeout_s, what="peer heartbeat",
+            )
+        except BaseException:
+            client.close()
+            raise
+        self._client, self._drop = client, drop
+        self._peer_hb = check_words(peer.registers, 1, "peer heartbeat")[0]
+        self._peer_hb_changed = time.monotonic()
+        self.epoch += 1
+        self.reconnect_attempts = 0
+        self._backoff = cfg.backoff_initial_s
+        self._state = LinkState.CONNECTED
+        self._up.set()
+
+    def _close_client(self, err: DriverError) -> None:
+        client, self._client = self._client, None
+        drop, self._drop = self._drop, None
+        if drop is not None and not drop.done():
+            drop.set_result(None)
+        if client is not None:
+            client.close()
+        self._down_error = err
+
+    def _mark_down(self, err: DriverError) -> None:
+        if self._state is not LinkState.CONNECTED:
+            return
+        self._close_client(err)
+        self._state = LinkState.RECONNECTING
+        self._up.clear()
+        self._backoff = self.config.backoff_initial_s
+        self._wake.set()
+
+    # -- requests ------------------------------------------------------------------------
+
+    async def _request(
+        self, client: AsyncModbusTcpClient, drop: asyncio.Future[None], op: _Op,
+        timeout_s: float, *, what: str,
+    ) -> ModbusPDU:
+        name = self.config.name
+        if timeout_s <= 0:
+            raise CommandTimeout(f"{name}: no time left for {what}")
+        task = asyncio.ensure_future(op(client))
+        try:
+            done, _ = await asyncio.wait(
+                (task, drop), timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED
+            )
+        except BaseException:
+            task.cancel()
+            raise
+        if task not in done:
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+            if drop.done():
+                raise NotConnectedError(f"{name}: link dropped during {what}")
+            raise CommandTimeout(f"{name}: no reply to {what} within {timeout_s:.3g} s")
+        try:
+            pdu = task.result()
+        except ConnectionException as exc:
+            raise NotConnectedError(f"{name}: {what}: {exc}") from exc
+        except ModbusIOException as exc:
+            if "no response" in str(exc).lower():
+                raise CommandTimeout(f"{name}: no reply to {what}: {exc}") from exc
+            raise ProtocolError(f"{name}: {what}: {exc}") from exc
+        except ModbusException as exc:
+            raise ProtocolError(f"{name}: {what}: {exc}") from exc
+        if pdu.isError():
+            raise ProtocolError(
+                f"{name}: {what}: Modbus exception response, code "
+                f"{getattr(pdu, 'exception_code', '?')}"
+            )
+        return pdu
+
+    async def _execute(self, op: _Op, timeout_s: float, what: str) -> ModbusPDU:
+        if self._state is not LinkState.CONNECTED or self._client is None or self._drop is None:
+            raise self._down()
+        limit = self.config.request_timeout_s
+        effective = min(limit, timeout_s)
+        try:
+            return await self._request(self._client, self._drop, op, effective, what=what)
+        except CommandTimeout as exc:
+            # Only the link's own request timeout is evidence of a silent peer; a caller's
+            # shorter deadline is not.
+            if effective >= limit:
+                self._mark_down(exc)
+            raise
+        except NotConnectedError as exc:
+            self._mark_down(exc)
+            raise
+
+    async def read(self, address: int, count: int, timeout_s: float) -> list[int]:
+        """Read ``count`` holding registers (FC3) as 16-bit words."""
+        pdu = await self._execute(
+            _read(address, count, self.config.device_id), timeout_s, f"read {address}+{count}"
+        )
+        return check_words(pdu.registers, count, f"{self.config.name}: read {address}+{count}")
+
+    async def write(self, address: int, values: Sequence[int], timeout_s: float) -> None:
+        """Write holding registers in one request (FC16)."""
+        regs = check_words(values, len(values), "write")
+        await self._execute(
+            _write(address, regs, self.config.device_id), timeout_s,
+            f"write {address}+{len(regs)}",
+        )
+
+    # -- heartbeat -----------------------------------------------------------------------
+
+    def note_peer_heartbeat(self, value: int) -> None:
+        """Feed the watchdog with a peer heartbeat value read by anyone."""
+        if value != self._peer_hb:
+            self._peer_hb = value
+            self._peer_hb_changed = time.monotonic()
+
+    @property
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the peer's heartbeat last changed."""
+        return time.monotonic() - self._peer_hb_changed
+
+    def check_heartbeat(self) -> None:
+        """Raise HeartbeatLost if the peer's heartbeat has not changed within the watchdog."""
+        age = self.heartbeat_age_s
+        if self._state is LinkState.CONNECTED and age > self.config.peer_watchdog_s:
+            raise HeartbeatLost(
+                f"{self.config.name}: heartbeat unchanged at {self._peer_hb} for {age:.2f} s "
+                f"(watchdog {self.config.peer_watchdog_s:.2f} s)"
+            )
+
+    async def _tick(self) -> None:
+        cfg = self.config
+        self._host_hb = (self._host_hb + 1) & 0xFFFF
+        with contextlib.suppress(DriverError):
+            await self._execute(
+                _write1(cfg.host_heartbeat_address, self._host_hb, cfg.device_id),
+                cfg.request_timeout_s, "host heartbeat",
+            )
+            pdu = await self._execute(
+                _read(cfg.peer_heartbeat_address, 1, cfg.device_id),
+                cfg.request_timeout_s, "peer heartbeat",
+            )
+            self.note_peer_heartbeat(check_words(pdu.registers, 1, "peer heartbeat")[0])
+
+    async def _supervise(self) -> None:
+        cfg = self.config
+        while True:
+            if self._state is LinkState.CONNECTED:
+                await self._tick()
+                await self._sleep(cfg.heartbeat_period_s)
+                continue
+            await self._sleep(self._backoff)
+            try:
+                await self._open(cfg.connect_timeout_s)
+            except DriverError as exc:
+                self._down_error = exc
+                self.reconnect_attempts += 1
+                self._backoff = min(max(self._backoff, cfg.backoff_initial_s) * 2,
+                                    cfg.backoff_max_s)
+
+    async def _sleep(self, seconds: float) -> None:
+        """Sleep, or return early when woken (link dropped, connect() asked for a retry)."""
+        if seconds > 0 and not self._wake.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), seconds)
+        self._wake.clear()
+
+
+def _read(address: int, count: int, device_id: int) -> _Op:
+    def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
+        return c.read_holding_registers(address, count=count, device_id=device_id)
+    return op
+
+
+def _write(address: int, values: list[int], device_id: int) -> _Op:
+    def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
+        return c.write_registers(address, values, device_id=device_id)
+    return op
+
+
+def _write1(address: int, value: int, device_id: int) -> _Op:
+    def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
+        return c.write_register(address, value, device_id=device_id)
+    return op
+
+
+# --------------------------------------------------------------------------------------------
+# Handshake
+# --------------------------------------------------------------------------------------------
+
+
+class Deadline:
+    """A point in time (monotonic) a call must finish by."""
+
+    def __init__(self, timeout_s: float | None) -> None:
+        self.timeout_s = DEFAULT_TIMEOUT_S if timeout_s is None else float(timeout_s)
+        if not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
+            raise ValueError(f"timeout_s must be a positive number, got {timeout_s!r}")
+        self.at = time.monotonic() + self.timeout_s
+
+    def remaining(self) -> float:
+        return self.at - time.monotonic()
+
+    def expired(self) -> bool:
+        return self.remaining() <= 0
+
+
+S = TypeVar("S")
+
+
+@dataclass(frozen=True)
+class CommandParams:
+    """The command block's parameters: four targets (scaled DINT counts), speed, pose number."""
+
+    targets: tuple[int, int, int, int] = (0, 0, 0, 0)
+    speed_pct: int = 100
+    pose_no: int = 0
+
+    def registers(self, word: int) -> list[int]:
+        regs: list[int] = []
+        for t in self.targets:
+            regs += encode_dint(t)
+        return [*regs, self.speed_pct, self.pose_no, word]
+
+
+class HandshakeDriver(ABC, Generic[S]):
+    """Command toggle/echo handshake and status polling shared by the gantry and SCARA drivers.
+
+    Subclasses decode their status block (:meth:`_decode`) and say how a status maps to an
+    exception (:meth:`_fault_error`). One command runs at a time (others wait for the lock
+    within their timeout), except STOP, which may be sent while a move is waiting.
+    """
+
+    device: str = "device"
+
+    def __init__(
+        self, link: ModbusLink, *, poll_period_s: float = 0.005, ack_timeout_s: float = 0.5
+    ) -> None:
+        self.link = link
+        self.poll_period_s = poll_period_s
+        self.ack_timeout_s = ack_timeout_s
+        self._lock = asyncio.Lock()
+        self._last: S | None = None
+
+    @abstractmethod
+    def _decode(self, words: Sequence[int]) -> S: ...
+
+    @abstractmethod
+    def _header(self, status: S) -> StatusHeader: ...
+
+    @abstractmethod
+    def _alarm(self, code: int) -> AlarmInfo: ...
+
+    @property
+    def link_state(self) -> LinkState:
+        return self.link.state
+
+    async def connect(self, timeout_s: float | None = None) -> None:
+        """Connect (or wait for the reconnect); checks MAP_ID and MAP_VERSION."""
+        deadline = Deadline(timeout_s)
+        fresh = self.link.state is LinkState.DISCONNECTED
+        await self.link.connect(deadline.remaining())
+        try:
+            await self._read(deadline)
+        except BaseException:
+            if fresh:
+                await self.link.close()
+            raise
+
+    async def close(self) -> None:
+        await self.link.close()
+
+    async def _read(self, deadline: Deadline, *, heartbeat: bool = True) -> S:
+        """One fresh status block, decoded; feeds (and unless told not to, checks) the
+        heartbeat watchdog."""
+        words = await self.link.read(STATUS_ADDRESS, STATUS_COUNT, deadline.remaining())
+        status = self._decode(words)
+        self.link.note_peer_heartbeat(self._header(status).heartbeat)
+        self._last = status
+        if heartbeat:
+            self.link.check_heartbeat()
+        return status
+
+    def _fault_error(self, status: S) -> DriverError | None:
+        """The exception a status stands for (e-stop, alarm, door), or None."""
+        h = self._header(status)
+        if h.has(StatusBit.ESTOP):
+            code = f" (alarm {h.alarm_code})" if h.alarm_code else ""
+            return EmergencyStop(f"{self.device}: emergency stop active{code}")
+        if h.alarm_code:
+            return alarm_error(self.device, self._alarm(h.alarm_code))
+        if not h.has(StatusBit.DOOR_CLOSED):
+            return InterlockOpen(f"{self.device}: cell door open")
+        return None
+
+    def _check_can_move(self, status: S, verb: str, *, need_homed: bool) -> None:
+        """Refuse a motion command before sending it: interlocks, alarms, busy, not homed."""
+        err = self._fault_error(status)
+        if err is not None:
+            raise err
+        h = self._header(status)
+        if not h.has(StatusBit.HOST_LINK_OK):
+            raise HeartbeatLost(
+                f"{self.device}: {verb}: the controller does not see the host heartbeat yet",
+                code=ALARM_HOST_WATCHDOG,
+            )
+        if h.has(StatusBit.BUSY):
+            raise DeviceFault(f"{self.device}: {verb}: a motion is still running (stop first)")
+        if need_homed and not h.has(StatusBit.HOMED):
+            raise DeviceFault(f"{self.device}: {verb}: axes not homed (home first)")
+
+    def _reason_error(self, status: S, verb: str) -> DriverError:
+        """The exception for a REJECTED or ABORTED command."""
+        h = self._header(status)
+        reason = h.cmd_reason
+        text = f"{self.device}: {verb} {h.cmd_result.name.lower()}: {REASON_TEXT[reason]}"
+        if reason in (Reason.FAULT_ACTIVE, Reason.ALARM, Reason.CAUSE_PERSISTS, Reason.ESTOP,
+                      Reason.DOOR_OPEN):
+            err = self._fault_error(status)
+            if err is not None:
+                return err
+        if reason == Reason.ESTOP:
+            return EmergencyStop(text)
+        if reason == Reason.DOOR_OPEN:
+            return InterlockOpen(text)
+        if reason == Reason.TARGET_OUT_OF_LIMITS:
+            return LimitError(text)
+        if reason == Reason.HOST_WATCHDOG:
+            return HeartbeatLost(text, code=ALARM_HOST_WATCHDOG)
+        if reason in (Reason.UNKNOWN_COMMAND, Reason.INVALID_PARAMETER):
+            return ProtocolError(text)
+        return DeviceFault(text, code=h.alarm_code)
+
+    async def _issue(
+        self, code: Command, params: CommandParams, deadline: Deadline,
+        precheck: Callable[[S], None] | None = None,
+    ) -> tuple[int, S]:
+        """Write one command with a fresh toggle and wait for its echo.
+
+        The toggle is the inverse of CMD_ECHO's in a status read just before the write;
+        ``precheck`` may refuse the command on that status (nothing is written then). Returns
+        the command word and the first status that echoes it. A REJECTED command raises the
+        mapped exception; no echo within the acknowledge timeout is a CommandTimeout. The
+        command is written once and never re-sent.
+        """
+        # STOP goes out even when the heartbeat watchdog has expired.
+        checked = code != Command.STOP
+        status = await self._read(deadline, heartbeat=checked)
+        if precheck is not None:
+            precheck(status)
+        echo = self._header(status).cmd_echo
+        word = command_word(code, not bool(echo & TOGGLE_BIT))
+        await self.link.write(COMMAND_ADDRESS, params.registers(word), deadline.remaining())
+        ack_by = min(deadline.at, time.monotonic() + self.ack_timeout_s)
+        while True:
+            status = await self._read(deadline, heartbeat=checked)
+            h = self._header(status)
+            if h.cmd_echo == word:
+                if h.cmd_result == CommandResult.REJECTED:
+                    raise self._reason_error(status, code.name)
+                return word, status
+            if time.monotonic() >= ack_by:
+                raise CommandTimeout(
+                    f"{self.device}: {code.name} (0x{word:04X}) not acknowledged within "
+                    f"{self.ack_timeout_s:.3g} s (CMD_ECHO 0x{h.cmd_echo:04X})"
+                )
+            await asyncio.sleep(self.poll_period_s)
+
+    async def _wait(
+        self, word: int, status: S, deadline: Deadline, verb: str,
+        finished: Callable[[S], bool], check: Callable[[S], None] | None = None,
+        *, faults: bool = True,
+    ) -> S:
+        """Poll until ``finished(status)`` after the command reports DONE.
+
+        Raises the mapped exception on an alarm, e-stop, door or abort, DeviceFault if another
+        command replaced this one, CommandTimeout at the deadline (with the last status).
+        ``check`` may raise (e.g. a skew fault) on every status.
+        """
+        while True:
+            h = self._header(status)
+            if h.cmd_echo != word:
+                raise DeviceFault(
+                    f"{self.device}: {verb} superseded by command 0x{h.cmd_echo:04X}",
+                    code=h.alarm_code,
+                )
+            if h.cmd_result == CommandResult.ABORTED:
+                raise self._reason_error(status, verb)
+            err = self._fault_error(status) if faults else None
+            if err is not None:
+                raise err
+            if check is not None:
+                check(status)
+            if h.cmd_result == CommandResult.DONE and finished(status):
+                return status
+            if deadline.expired():
+                raise CommandTimeout(
+                    f"{self.device}: {verb} not finished within {deadline.timeout_s:.3g} s "
+                    f"(result {h.cmd_result.name}, status {h.bits!r})"
+                )
+            await asyncio.sleep(min(self.poll_period_s, max(deadline.remaining(), 0.0)))
+            status = await self._read(deadline)
+
+    async def _locked(self, deadline: Deadline) -> None:
+        try:
+            await asyncio.wait_for(self._lock.acquire(), deadline.remaining())
+        except TimeoutError:
+            raise CommandTimeout(f"{self.device}: another command still running") from None
+
+    async def _stop_quietly(self) -> None:
+        """Best-effort STOP after a failed move (a fault of its own is not reported)."""
+        with contextlib.suppress(DriverError):
+            await self._issue(Command.STOP, CommandParams(), Deadline(self.ack_timeout_s))
+
+    async def stop(self, timeout_s: float | None = None) -> None:
+        """Controlled stop of all axes; returns at standstill. Accepted in any state."""
+        deadline = Deadline(timeout_s)
+        _, status = await self._issue(Command.STOP, CommandParams(), deadline)
+        while self._header(status).has(StatusBit.BUSY):
+            if deadline.expired():
+                raise CommandTimeout(f"{self.device}: STOP: axes still moving")
+            await asyncio.sleep(self.poll_period_s)
+            status = await self._read(deadline, heartbeat=False)
+
+    async def reset(self, timeout_s: float | None = None) -> None:
+        """Acknowledge latched alarms. Raises the alarm's exception if its cause persists."""
+        deadline = Deadline(timeout_s)
+        await self._locked(deadline)
+        try:
+            word, status = await self._issue(Command.RESET, CommandParams(), deadline)
+            await self._wait(
+                word, status, deadline, "RESET",
+                lambda s: not self._header(s).has(StatusBit.FAULT), faults=False,
+            )
+        finally:
+            self._lock.release()

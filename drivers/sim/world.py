@@ -1,0 +1,537 @@
+"""The virtual world: the physical truth behind the simulated cell.
+
+API summary (frames: *part* = the chassis design frame of the paper's Table 1; *cell* = the
+gantry frame of :mod:`drivers.sim.gantry_truth`, X1 rail = x axis, z up; all in mm, angles deg)
+
+Constants
+    ``DESIGN_POINTS_MM``       dict id -> (x, y, z), Table 1 (own copy; ``drivers`` never imports
+                               ``cellctl``).
+    ``MEASURED_IDS``           ("P1".."P4", "P5.1".."P5.3", "P6.1".."P6.3"): the contract CSV rows.
+    ``ARM_PLANE_Z_MM`` = -78.2 the plane that defines P5/P6 on the lower-arm arcs.
+
+Classes
+    ``Placement(rotation, translation_mm)``  rigid item -> cell transform; ``apply(points)``,
+        ``inverse_apply(points)``, ``apply_vectors(v)``, ``identity()``, ``nominal_fixture()``,
+        ``scattered(rng, sigma_mm, sigma_deg, about_mm=None)``.
+    ``LowerArm``  a lower arm's true arc: ``point_at_deg(angle_deg)``, ``rotation_at_deg(a)``,
+        ``pose_points_mm()``; ``pivot_mm``, ``axis``, ``radius_mm``, ``pose_angles_deg``.
+    ``FeatureSurface``  local plane (+ hole) around a measured point, for the camera.
+    ``VirtualPart(seed=None, *, deviations_mm=None, sigma_flange_mm=0.15, sigma_arm_mm=0.3)``
+        ``deviations_mm`` (dict P1..P6 -> (3,)), ``arms`` (dict "P5"/"P6" -> LowerArm),
+        ``true_points_part_mm()`` (P1..P6 and P5.1..P6.3), ``surfaces_part()`` (MEASURED_IDS ->
+        FeatureSurface), ``nominal_placement``, ``measured_ids``.
+    ``GoldenSample(cmm_noise_mm=0.0, seed=0)``  the paper's golden sample (Table 2 CMM values as
+        its truth): ``reference_mm()``.
+    ``CalibrationArtifact(seed=0, n_balls=20)``  reference balls over the working volume,
+        ``reference_mm()`` (artifact frame ~ cell frame).
+    ``Load(item, placement)``  one loading of a part/artifact on the fixture.
+    ``World(seed=0, installation_errors=None, sensor_noise_mm=0.01, ...)``
+        ``gantry`` (VirtualGantry), ``part``, ``golden``, ``artifact``, ``load(item, rng=None)``,
+        ``true_points_cell_mm(item_or_load)``, ``raw_measurements(item_or_load, rng=None)``,
+        ``readings_for_cell_points_mm(points, rng=None)``, ``write_raw_csv(path, readings)``.
+
+Errors: ``WorldError`` (a ValueError) for bad input; ``GantryTruthError`` from the gantry.
+
+Randomness: every draw comes from a seeded ``numpy.random.Generator``; the same seed gives the same
+world. The truth is written independently of ``cellctl``'s compensation and evaluation code.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
+
+from drivers.sim.gantry_truth import FloatArray, InstallationErrors, VirtualGantry
+
+DESIGN_POINTS_MM: dict[str, tuple[float, float, float]] = {
+    # Table 1 of the paper, part frame, mm.
+    "P1": (438.0, 318.0, -3.0),
+    "P2": (438.0, -318.0, -3.0),
+    "P3": (-622.0, -494.0, 93.0),
+    "P4": (-622.0, 494.0, 93.0),
+    "P5": (-15.3, -723.9, -78.2),
+    "P6": (-15.3, 723.9, -78.2),
+}
+FLANGE_IDS: tuple[str, ...] = ("P1", "P2", "P3", "P4")
+ARM_IDS: tuple[str, ...] = ("P5", "P6")
+FEATURE_IDS: tuple[str, ...] = FLANGE_IDS + ARM_IDS
+POSE_IDS: tuple[str, ...] = ("P5.1", "P5.2", "P5.3", "P6.1", "P6.2", "P6.3")
+MEASURED_IDS: tuple[str, ...] = FLANGE_IDS + POSE_IDS
+"""The rows of the raw-measurement contract CSV, in order."""
+
+ARM_PLANE_Z_MM: float = -78.2
+"""P5 and P6 are the points of their arm's arc in the plane z = -78.2 (part frame)."""
+
+# Arm geometry derived from the paper's Table 4 (raw data, cell frame): the three P5.n share x, so
+# the arc lies in a plane normal to x; the circle through them has radius 312.0 mm and centre
+# 312 mm inboard of P5.1 at P5.1's height, and P5.2/P5.3 sit at -9.0/+9.0 deg about it (cell z
+# down/up). With the part rotated 180 deg about x on the fixture, the pivot axis is the part's x
+# axis, the pivot is inboard (towards y = 0) of P5/P6, and P5.2 is the *raised* pose in the part
+# frame (part z up). Table 4's P6.n (signs corrected) give the mirror image.
+ARM_RADIUS_MM: float = 312.0
+ARM_POSE_ANGLES_DEG: tuple[float, float, float] = (0.0, 9.0, -9.0)
+"""Nominal SCARA pose angles of the arm about its pivot (deg, + raises the arm in part z)."""
+
+FLANGE_HOLE_RADIUS_MM: float = 10.0
+"""Radius of the hole in each sub-frame flange (P1-P4), mm (feature point = hole centre)."""
+
+# Fixture placement read off Table 4 vs Table 1 (best fit of P1-P4): rotated 180 deg about x and
+# translated by (750.0, 705.0, 390.0) mm (residual 0.5 mm RMS: the paper's installation errors).
+FIXTURE_ROTATION_DEG: tuple[float, float, float] = (180.0, 0.0, 0.0)  # xyz Euler, extrinsic
+FIXTURE_TRANSLATION_MM: tuple[float, float, float] = (750.0, 705.0, 390.0)
+
+# The golden sample's CMM coordinates (Table 2, part frame after transformation), own copy.
+# P5/P6 are defined on z = -78.2; the CMM printed -77.921/-78.086 there, which we read as the CMM's
+# own arm-pose reading, so only their x and y are taken (interpretation).
+_GOLDEN_CMM_MM: dict[str, tuple[float, float, float]] = {
+    "P1": (437.997, 318.004, -3.000),
+    "P2": (437.997, -318.004, -3.000),
+    "P3": (-622.034, -494.176, 93.045),
+    "P4": (-621.957, 493.924, 92.857),
+    "P5": (-15.473, -724.450, ARM_PLANE_Z_MM),
+    "P6": (-15.697, 724.450, ARM_PLANE_Z_MM),
+}
+
+
+class WorldError(ValueError):
+    """Bad input to the virtual world (unknown feature, wrong shape, inconsistent deviation)."""
+
+
+def _vec3(v: ArrayLike, name: str) -> FloatArray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise WorldError(f"{name} must be a finite 3-vector (mm), got {v!r}")
+    return a
+
+
+def _normalize(v: FloatArray) -> FloatArray:
+    out: FloatArray = v / np.linalg.norm(v)
+    return out
+
+
+# ----------------------------------------------------------------------------------- placement
+
+
+@dataclass(frozen=True, eq=False)
+class Placement:
+    """Rigid transform from an item's own frame to the cell frame: ``cell = R @ p + t`` (mm)."""
+
+    rotation: Rotation
+    translation_mm: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "translation_mm", _vec3(self.translation_mm, "translation_mm"))
+
+    @classmethod
+    def identity(cls) -> Placement:
+        return cls(Rotation.identity(), np.zeros(3))
+
+    @classmethod
+    def nominal_fixture(cls) -> Placement:
+        """The fixture's nominal placement of the chassis (near the paper's, see module notes)."""
+        return cls(
+            Rotation.from_euler("xyz", FIXTURE_ROTATION_DEG, degrees=True),
+            np.array(FIXTURE_TRANSLATION_MM),
+        )
+
+    def apply(self, points: ArrayLike) -> FloatArray:
+        """Item-frame points (..., 3) -> cell frame (..., 3)."""
+        p = np.asarray(points, dtype=float)
+        out: FloatArray = self.rotation.apply(p.reshape(-1, 3)).reshape(p.shape)
+        return out + self.translation_mm
+
+    def inverse_apply(self, points: ArrayLike) -> FloatArray:
+        """Cell-frame points (..., 3) -> item frame (..., 3)."""
+        p = np.asarray(points, dtype=float) - self.translation_mm
+        out: FloatArray = self.rotation.inv().apply(p.reshape(-1, 3)).reshape(p.shape)
+        return out
+
+    def apply_vectors(self, vectors: ArrayLike) -> FloatArray:
+        """Rotate direction vectors (..., 3) into the cell frame (no translation)."""
+        v = np.asarray(vectors, dtype=float)
+        out: FloatArray = self.rotation.apply(v.reshape(-1, 3)).reshape(v.shape)
+        return out
+
+    def scattered(
+        self, rng: np.random.Generator, sigma_mm: float, sigma_deg: float,
+        about_mm: ArrayLike | None = None,
+    ) -> Placement:
+        """This placement disturbed by a small random rigid motion (Gaussian, per axis) about the
+        cell point ``about_mm`` (default: this placement's translation), as one load scatters."""
+        centre = self.translation_mm if about_mm is None else _vec3(about_mm, "about_mm")
+        d_rot = Rotation.from_rotvec(np.radians(rng.normal(0.0, sigma_deg, size=3)))
+        d_t = rng.normal(0.0, sigma_mm, size=3)
+        rotation = d_rot * self.rotation
+        translation = d_rot.apply(self.translation_mm - centre) + centre + d_t
+        return Placement(rotation, translation)
+
+
+# ----------------------------------------------------------------------------------- the part
+
+
+@dataclass(frozen=True, eq=False)
+class LowerArm:
+    """The true arc of one lower arm's feature point (part frame, mm / deg).
+
+    ``point_at_deg(0)`` is the true P5 (or P6), on the plane z = -78.2. Angle ``a`` rotates the
+    arm about ``axis`` through ``pivot_mm``: ``pivot + R (cos a * w0 + sin a * v0)`` where ``w0``
+    points from the pivot to P5/P6 and ``v0`` is perpendicular to it with a positive z component.
+    """
+
+    feature: str
+    pivot_mm: FloatArray
+    axis: FloatArray
+    zero_direction: FloatArray
+    radius_mm: float
+    pose_angles_deg: tuple[float, float, float]
+
+    @property
+    def up_direction(self) -> FloatArray:
+        v = np.cross(self.axis, self.zero_direction)
+        return v if v[2] >= 0.0 else -v
+
+    def point_at_deg(self, angle_deg: ArrayLike) -> FloatArray:
+        """Feature point(s) at arm angle(s) ``angle_deg`` (shape (...)), returns (..., 3)."""
+        a = np.radians(np.asarray(angle_deg, dtype=float))[..., None]
+        return self.pivot_mm + self.radius_mm * (
+            np.cos(a) * self.zero_direction + np.sin(a) * self.up_direction
+        )
+
+    def rotation_at_deg(self, angle_deg: float) -> Rotation:
+        """The arm's rotation (about its pivot axis) at ``angle_deg`` from its zero pose."""
+        sign = 1.0 if np.dot(np.cross(self.axis, self.zero_direction), self.up_direction) > 0 \
+            else -1.0
+        return Rotation.from_rotvec(sign * np.radians(angle_deg) * self.axis)
+
+    def pose_points_mm(self) -> dict[str, FloatArray]:
+        """The feature point at the three SCARA poses: ids ``P5.1``.. (or ``P6.1``..)."""
+        pts = self.point_at_deg(np.array(self.pose_angles_deg))
+        return {f"{self.feature}.{i + 1}": pts[i] for i in range(3)}
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureSurface:
+    """The local part surface around one measured point (item frame, mm).
+
+    A plane through ``centre_mm`` with unit ``normal`` (pointing to the sensor side);
+    ``hole_radius_mm`` > 0 cuts a circular hole centred at ``centre_mm`` (flanges);
+    ``half_size_mm`` bounds the patch
+    (a square of side 2*half_size about the centre, with ``in_plane_x`` as one edge direction).
+    """
+
+    feature: str
+    centre_mm: FloatArray
+    normal: FloatArray
+    in_plane_x: FloatArray
+    half_size_mm: float
+    hole_radius_mm: float = 0.0
+
+
+class VirtualPart:
+    """A chassis part with true per-feature deviations (part frame, mm).
+
+    ``seed``: draws deviations (Gaussian per axis, ``sigma_flange_mm`` for P1-P4,
+    ``sigma_arm_mm`` for P5/P6 in x and y) and the arm geometry scatter (radius, axis tilt, SCARA
+    pose offset). ``deviations_mm``: explicit deviations (missing features are zero) - then the arm
+    geometry is nominal unless ``seed`` is also given. Neither: a perfect part.
+    P5/P6 deviations must have a zero z component (they are defined on z = -78.2).
+    """
+
+    def __init__(
+        self,
+        seed: int | None = None,
+        *,
+        deviations_mm: Mapping[str, ArrayLike] | None = None,
+        sigma_flange_mm: float = 0.15,
+        sigma_arm_mm: float = 0.3,
+        arm_radius_sigma_mm: float = 0.5,
+        arm_axis_tilt_sigma_deg: float = 0.1,
+        arm_pose_offset_max_deg: float = 1.5,
+        arm_pose_sigma_deg: float = 0.05,
+        name: str = "part",
+    ) -> None:
+        for nm, v in (("sigma_flange_mm", sigma_flange_mm), ("sigma_arm_mm", sigma_arm_mm),
+                      ("arm_radius_sigma_mm", arm_radius_sigma_mm),
+                      ("arm_axis_tilt_sigma_deg", arm_axis_tilt_sigma_deg),
+                      ("arm_pose_offset_max_deg", arm_pose_offset_max_deg),
+                      ("arm_pose_sigma_deg", arm_pose_sigma_deg)):
+            if not np.isfinite(v) or v < 0.0:
+                raise WorldError(f"{nm} must be finite and >= 0, got {v!r}")
+        self.name = name
+        self.seed = seed
+        rng = np.random.default_rng(seed) if seed is not None else None
+        devs: dict[str, FloatArray] = {k: np.zeros(3) for k in FEATURE_IDS}
+        if rng is not None:
+            for k in FLANGE_IDS:
+                devs[k] = rng.normal(0.0, sigma_flange_mm, size=3)
+            for k in ARM_IDS:
+                devs[k] = np.array([*rng.normal(0.0, sigma_arm_mm, size=2), 0.0])
+        if deviations_mm is not None:
+            devs = {k: np.zeros(3) for k in FEATURE_IDS}
+            for k, dev in deviations_mm.items():
+                if k not in FEATURE_IDS:
+                    raise WorldError(f"unknown feature {k!r} in deviations_mm; "
+                                     f"expected some of {', '.join(FEATURE_IDS)}")
+                devs[k] = _vec3(dev, f"deviation of {k}")
+        for k in ARM_IDS:
+            if abs(float(devs[k][2])) > 1e-12:
+                raise WorldError(f"deviation of {k} must have z = 0: {k} is defined on the plane "
+                                 f"z = {ARM_PLANE_Z_MM} mm, got dz = {devs[k][2]!r}")
+        self._deviations = devs
+        self.arms: dict[str, LowerArm] = {
+            k: self._make_arm(k, rng, arm_radius_sigma_mm, arm_axis_tilt_sigma_deg,
+                              arm_pose_offset_max_deg, arm_pose_sigma_deg)
+            for k in ARM_IDS
+        }
+
+    def _make_arm(
+        self, feature: str, rng: np.random.Generator | None, radius_sigma: float,
+        tilt_sigma_deg: float, offset_max_deg: float, pose_sigma_deg: float,
+    ) -> LowerArm:
+        point = np.array(DESIGN_POINTS_MM[feature]) + self._deviations[feature]
+        axis = np.array([1.0, 0.0, 0.0])
+        radius = ARM_RADIUS_MM
+        angles = np.array(ARM_POSE_ANGLES_DEG)
+        if rng is not None:
+            radius += float(rng.normal(0.0, radius_sigma))
+            tilt = Rotation.from_rotvec(np.radians([0.0, *rng.normal(0.0, tilt_sigma_deg, 2)]))
+            axis = _normalize(tilt.apply(axis))
+            # The SCARA does not hit the design crossing exactly: the poses share an offset.
+            angles = angles + rng.uniform(-offset_max_deg, offset_max_deg) \
+                + rng.normal(0.0, pose_sigma_deg, size=3)
+        outward = np.array([0.0, np.sign(point[1]), 0.0])
+        w0 = _normalize(outward - np.dot(outward, axis) * axis)
+        # The pivot is placed so that the arc passes through the true point at angle 0.
+        pivot = point - radius * w0
+        return LowerArm(feature, pivot, axis, w0, float(radius),
+                        (float(angles[0]), float(angles[1]), float(angles[2])))
+
+    @property
+    def deviations_mm(self) -> dict[str, FloatArray]:
+        """True deviation from design per feature P1..P6 (part frame, mm)."""
+        return {k: v.copy() for k, v in self._deviations.items()}
+
+    def true_points_part_mm(self) -> dict[str, FloatArray]:
+        """True P1..P6 and the arm pose points P5.1..P6.3 (part frame, mm)."""
+        out: dict[str, FloatArray] = {
+            k: np.array(DESIGN_POINTS_MM[k]) + self._deviations[k] for k in FEATURE_IDS
+        }
+        for k in ARM_IDS:
+            # the arc's zero angle is the true point by construction
+            out[k] = self.arms[k].point_at_deg(0.0)
+            out.update(self.arms[k].pose_points_mm())
+        return out
+
+    def surfaces_part(self) -> dict[str, FeatureSurface]:
+        """Local surfaces around each measured point (MEASURED_IDS; part frame).
+
+        Flanges face part -z (up in the cell, towards the sensor: the part lies rotated 180 deg
+        about x); each has a hole of :data:`FLANGE_HOLE_RADIUS_MM`. Arm patches turn with the arm.
+        """
+        pts = self.true_points_part_mm()
+        down = np.array([0.0, 0.0, -1.0])
+        ex = np.array([1.0, 0.0, 0.0])
+        out: dict[str, FeatureSurface] = {
+            k: FeatureSurface(k, pts[k], down, ex, 40.0, FLANGE_HOLE_RADIUS_MM)
+            for k in FLANGE_IDS
+        }
+        for k in ARM_IDS:
+            arm = self.arms[k]
+            for i, ang in enumerate(arm.pose_angles_deg):
+                pid = f"{k}.{i + 1}"
+                rot = arm.rotation_at_deg(ang)
+                out[pid] = FeatureSurface(pid, pts[pid], _normalize(rot.apply(down)),
+                                          _normalize(rot.apply(ex)), 25.0)
+        return out
+
+    @property
+    def nominal_placement(self) -> Placement:
+        return Placement.nominal_fixture()
+
+    @property
+    def measured_ids(self) -> tuple[str, ...]:
+        return MEASURED_IDS
+
+
+class GoldenSample(VirtualPart):
+    """The golden sample: its truth is the paper's CMM coordinates (Table 2), deviations below
+    0.6 mm, nominal arm geometry and exact SCARA poses. ``reference_mm()`` is what the CMM
+    reports: the truth plus optional Gaussian CMM noise ``cmm_noise_mm`` (seeded)."""
+
+    def __init__(self, cmm_noise_mm: float = 0.0, seed: int = 0) -> None:
+        devs = {k: np.array(v) - np.array(DESIGN_POINTS_MM[k]) for k, v in _GOLDEN_CMM_MM.items()}
+        super().__init__(None, deviations_mm=devs, name="golden")
+        if not np.isfinite(cmm_noise_mm) or cmm_noise_mm < 0.0:
+            raise WorldError(f"cmm_noise_mm must be finite and >= 0, got {cmm_noise_mm!r}")
+        rng = np.random.default_rng(seed)
+        truth = self.true_points_part_mm()
+        self._reference = {k: v + rng.normal(0.0, cmm_noise_mm, 3) for k, v in truth.items()}
+
+    def reference_mm(self) -> dict[str, FloatArray]:
+        """CMM reference coordinates (part frame, mm): P1..P6 and P5.1..P6.3."""
+        return {k: v.copy() for k, v in self._reference.items()}
+
+
+class CalibrationArtifact:
+    """A rigid frame carrying ``n_balls`` reference spheres spread over the working volume.
+
+    Its frame is nominally the cell frame (placed with :meth:`Placement.identity`). Centres are a
+    jittered grid over x 100..1500, y 100..1700, z 250..550 mm (seeded). ``reference_mm()`` gives
+    the CMM-calibrated centres (artifact frame); ids ``B01``, ``B02``, ...
+    """
+
+    def __init__(self, seed: int = 0, n_balls: int = 20, ball_radius_mm: float = 12.7) -> None:
+        if n_balls < 4:
+            raise WorldError(f"n_balls must be >= 4 for a 3-D calibration, got {n_balls}")
+        self.name = "artifact"
+        self.ball_radius_mm = float(ball_radius_mm)
+        rng = np.random.default_rng(seed)
+        nx = int(np.ceil(np.sqrt(n_balls * 1400.0 / 1600.0)))
+        ny = int(np.ceil(n_balls / nx))
+        gx, gy = np.meshgrid(np.linspace(100.0, 1500.0, nx), np.linspace(100.0, 1700.0, ny))
+        xy = np.column_stack([gx.ravel(), gy.ravel()])[:n_balls]
+        xy = xy + rng.uniform(-30.0, 30.0, size=xy.shape)
+        z = rng.uniform(250.0, 550.0, size=n_balls)
+        centres = np.column_stack([xy, z])
+        self._centres = {f"B{i + 1:02d}": centres[i] for i in range(n_balls)}
+
+    def true_points_part_mm(self) -> dict[str, FloatArray]:
+        """True ball centres (artifact frame, mm)."""
+        return {k: v.copy() for k, v in self._centres.items()}
+
+    def reference_mm(self) -> dict[str, FloatArray]:
+        """Reference (CMM) ball centres, artifact frame, mm."""
+        return self.true_points_part_mm()
+
+    @property
+    def nominal_placement(self) -> Placement:
+        return Placement.identity()
+
+    @property
+    def measured_ids(self) -> tuple[str, ...]:
+        return tuple(self._centres)
+
+
+Item = VirtualPart | CalibrationArtifact
+
+
+@dataclass(frozen=True, eq=False)
+class Load:
+    """One loading of an item on the fixture, with its actual placement."""
+
+    item: Item
+    placement: Placement
+
+
+# ----------------------------------------------------------------------------------- the world
+
+
+@dataclass
+class World:
+    """The virtual cell: gantry installation errors, a part, the golden sample, an artifact.
+
+    ``seed`` drives everything not given explicitly: the installation errors
+    (``InstallationErrors.random`` at ``error_scale``), the default ``part`` and the load scatter
+    and sensor noise stream. ``sensor_noise_mm`` is the sensor's Gaussian noise per axis in the
+    cell frame; ``placement_sigma_mm``/``placement_sigma_deg`` the fixture's load scatter.
+    """
+
+    seed: int = 0
+    installation_errors: InstallationErrors | None = None
+    sensor_noise_mm: float = 0.01
+    placement_sigma_mm: float = 0.05
+    placement_sigma_deg: float = 0.005
+    error_scale: float = 1.0
+    gantry: VirtualGantry = field(init=False)
+    part: VirtualPart = field(init=False)
+    golden: GoldenSample = field(init=False)
+    artifact: CalibrationArtifact = field(init=False)
+
+    def __post_init__(self) -> None:
+        for nm in ("sensor_noise_mm", "placement_sigma_mm", "placement_sigma_deg", "error_scale"):
+            v = getattr(self, nm)
+            if not np.isfinite(v) or v < 0.0:
+                raise WorldError(f"{nm} must be finite and >= 0, got {v!r}")
+        if self.installation_errors is None:
+            self.installation_errors = InstallationErrors.random(
+                np.random.default_rng([self.seed, 0]), scale=self.error_scale)
+        self.gantry = VirtualGantry(self.installation_errors)
+        self.part = VirtualPart(seed=self.seed)
+        self.golden = GoldenSample()
+        self.artifact = CalibrationArtifact(seed=self.seed)
+        self._rng = np.random.default_rng([self.seed, 1])
+
+    def load(self, item: Item, rng: np.random.Generator | None = None) -> Load:
+        """Put ``item`` on the fixture: its nominal placement with this load's random scatter
+        (about the item's centroid), from ``rng`` or the world's own stream."""
+        r = self._rng if rng is None else rng
+        nominal = item.nominal_placement
+        centroid = nominal.apply(np.array(list(item.true_points_part_mm().values())).mean(0))
+        placement = nominal.scattered(r, self.placement_sigma_mm, self.placement_sigma_deg,
+                                      about_mm=centroid)
+        return Load(item, placement)
+
+    @staticmethod
+    def _resolve(item: Item | Load) -> Load:
+        if isinstance(item, Load):
+            return item
+        if isinstance(item, VirtualPart | CalibrationArtifact):
+            return Load(item, item.nominal_placement)
+        raise WorldError(f"expected a VirtualPart, CalibrationArtifact or Load, got {item!r}")
+
+    def true_points_cell_mm(self, item: Item | Load) -> dict[str, FloatArray]:
+        """True points of ``item`` in the cell frame (mm). An item without a :class:`Load` is at
+        its nominal placement."""
+        ld = self._resolve(item)
+        return {k: ld.placement.apply(v) for k, v in ld.item.true_points_part_mm().items()}
+
+    def readings_for_cell_points_mm(
+        self, points: ArrayLike, rng: np.random.Generator | None = None
+    ) -> FloatArray:
+        """Axis readings (..., 3) when the sensor measures the true cell ``points`` (..., 3),
+        with the sensor's Gaussian noise (cell frame) added first; ``rng`` None uses the world's
+        stream. A noise of 0 gives exact readings."""
+        r = self._rng if rng is None else rng
+        p = np.asarray(points, dtype=float)
+        noisy = p + r.normal(0.0, self.sensor_noise_mm, size=p.shape) \
+            if self.sensor_noise_mm > 0 else p
+        return self.gantry.readings_for_point_mm(noisy)
+
+    def raw_measurements(
+        self, item: Item | Load, rng: np.random.Generator | None = None
+    ) -> dict[str, FloatArray]:
+        """Raw axis readings (cell nominal coordinates, mm) of every measured point of ``item``
+        (``MEASURED_IDS`` for a part, ``B01``.. for the artifact)."""
+        ld = self._resolve(item)
+        truth = self.true_points_cell_mm(ld)
+        ids = ld.item.measured_ids
+        readings = self.readings_for_cell_points_mm(np.array([truth[k] for k in ids]), rng)
+        return {k: readings[i] for i, k in enumerate(ids)}
+
+    @staticmethod
+    def write_raw_csv(path: str | Path, readings: Mapping[str, ArrayLike]) -> Path:
+        """Write readings as the contract CSV: header ``feature,x,y,z``, one row per id in the
+        mapping's order, 6 decimals (mm). A part's readings must hold every id of
+        ``MEASURED_IDS``."""
+        rows = list(readings.items())
+        ids = [k for k, _ in rows]
+        if any(k in MEASURED_IDS for k in ids):
+            missing = [k for k in MEASURED_IDS if k not in readings]
+            if missing:
+                raise WorldError(f"raw readings lack {', '.join(missing)}")
+            rows = [(k, readings[k]) for k in MEASURED_IDS] + \
+                [(k, v) for k, v in rows if k not in MEASURED_IDS]
+        out = Path(path)
+        with out.open("w", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(["feature", "x", "y", "z"])
+            for k, v in rows:
+                p = _vec3(v, f"reading of {k}")
+                w.writerow([k, *(f"{c:.6f}" for c in p)])
+        return out

@@ -1,0 +1,268 @@
+"""The ``cellctl`` command line: as a subprocess (``python -m cellctl``) and in-process."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cellctl.calibration.calfile import load_calibration
+from cellctl.cli import CALIBRATION_ENV, main
+from cellctl.evaluation.measurements import write_point_csv
+from drivers.sim.world import Load, World
+from drivers.sim.world import Placement as WorldPlacement
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE4 = ROOT / "cellctl" / "data" / "paper" / "table4_raw.csv"
+FEATURE_IDS = ["P1", "P2", "P3", "P4", "P5", "P6"]
+FEATURE_KEYS = {"id", "nominal_mm", "measured_mm", "deviation_mm", "tolerance_mm",
+                "uncertainty_mm", "status"}
+FIT_KEYS = {"method", "rms_mm", "max_mm", "rotation", "translation_mm"}
+
+
+def _run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    full_env = {k: v for k, v in os.environ.items() if k != CALIBRATION_ENV}
+    full_env.update(env or {})
+    return subprocess.run(
+        [sys.executable, "-m", "cellctl", *args], capture_output=True, text=True,
+        cwd=ROOT, env=full_env, timeout=120, check=False,
+    )
+
+
+def _check_contract(doc: dict[str, Any]) -> None:
+    assert doc["decision"] in ("accept", "reject")
+    assert set(doc["fit"]) == FIT_KEYS
+    fit = doc["fit"]
+    assert fit["method"] in ("kabsch", "simplex", "minimax")
+    assert isinstance(fit["rms_mm"], float) and isinstance(fit["max_mm"], float)
+    rot = np.array(fit["rotation"])
+    assert rot.shape == (3, 3)
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
+    assert len(fit["translation_mm"]) == 3
+    assert [f["id"] for f in doc["features"]] == FEATURE_IDS
+    for feature in doc["features"]:
+        assert set(feature) == FEATURE_KEYS
+        for key in FEATURE_KEYS - {"id", "status"}:
+            assert len(feature[key]) == 3 and all(isinstance(v, float) for v in feature[key])
+        assert feature["status"] in ("ok", "out", "uncertain")
+        np.testing.assert_allclose(
+            np.subtract(feature["measured_mm"], feature["nominal_mm"]), feature["deviation_mm"],
+            atol=1e-9)
+
+
+def test_evaluate_json_subprocess_paper_without_compensation() -> None:
+    proc = _run("evaluate", str(TABLE4), "--no-compensation", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    doc = json.loads(proc.stdout)
+    _check_contract(doc)
+    assert doc["decision"] == "reject"
+    assert doc["fit"]["method"] == "simplex"            # the program's default
+    p6 = doc["features"][5]
+    assert p6["status"] == "out" and p6["deviation_mm"][1] > 1.2
+    assert doc["calibration"] is None and doc["compensated"] is False
+    # --paper evaluates the same bundled Table 4.
+    paper = _run("evaluate", "--paper", "--no-compensation", "--json")
+    assert json.loads(paper.stdout)["features"] == doc["features"]
+
+
+def test_evaluate_with_calibration_and_fit_options() -> None:
+    proc = _run("evaluate", "--paper", "--calibration", "paper-table3", "--fit", "kabsch",
+                "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    _check_contract(doc)
+    assert doc["fit"]["method"] == "kabsch"
+    assert doc["calibration"]["name"] == "paper-table3" and doc["compensated"] is True
+    assert doc["decision"] == "accept"
+    worst = max(abs(v) for f in doc["features"] for v in f["deviation_mm"])
+    assert 0.6 < worst < 0.8
+
+
+def test_default_calibration_comes_from_the_environment_else_a_warning() -> None:
+    plain = _run("evaluate", "--paper", "--json")
+    assert plain.returncode == 0
+    assert "warning" in plain.stderr and "WITHOUT gantry compensation" in plain.stderr
+    assert json.loads(plain.stdout)["calibration"] is None
+    active = _run("evaluate", "--paper", "--json", env={CALIBRATION_ENV: "paper-table3"})
+    assert active.returncode == 0 and active.stderr == ""
+    assert json.loads(active.stdout)["calibration"]["name"] == "paper-table3"
+    forced = _run("evaluate", "--paper", "--json", "--no-compensation",
+                  env={CALIBRATION_ENV: "paper-table3"})
+    assert json.loads(forced.stdout)["calibration"] is None
+    broken = _run("evaluate", "--paper", env={CALIBRATION_ENV: "no-such-calibration"})
+    assert broken.returncode == 2 and "no-such-calibration" in broken.stderr
+
+
+def test_readable_table(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--paper", "--no-compensation"]) == 0
+    out = capsys.readouterr().out
+    assert "DECISION:  REJECT" in out
+    for fid in FEATURE_IDS:
+        assert f"\n{fid} " in out
+    assert "P6 out of tolerance (y)" in out
+
+
+def _paper_lines() -> list[str]:
+    return TABLE4.read_text().splitlines()
+
+
+@pytest.mark.parametrize(
+    ("mutate", "line", "fragment"),
+    [
+        (lambda ls: [ls[0], *ls[1:4], *ls[5:]], 10, "missing feature P4"),
+        (lambda ls: [ls[0], "P1,NaN,386.976,393.078", *ls[2:]], 2, "not a finite number"),
+        (lambda ls: [*ls, ls[2]], 12, "duplicate feature id 'P2' (first on line 3)"),
+        (lambda ls: [ls[0], ls[1], "P2,1187.764,x1022,392.898", *ls[3:]], 3, "not a number"),
+        (lambda ls: [ls[0], *ls[1:6], "P5.2;734.206;1424.851;419.311", *ls[7:]], 7, "columns"),
+    ],
+)
+def test_bad_files_exit_2_with_one_line_naming_the_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], mutate: Any, line: int, fragment: str,
+) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join(mutate(_paper_lines())) + "\n")
+    code = main(["evaluate", str(path), "--no-compensation", "--json"])
+    captured = capsys.readouterr()
+    assert code == 2
+    assert captured.out == ""
+    err = captured.err.strip()
+    assert "\n" not in err
+    assert err.startswith(f"cellctl: error: {path}, line {line}: "), err
+    assert fragment in err
+
+
+def test_bad_file_in_a_subprocess(tmp_path: Path) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join([*_paper_lines(), _paper_lines()[3]]) + "\n")
+    proc = _run("evaluate", str(path), "--no-compensation")
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert proc.stderr.strip() == (
+        f"cellctl: error: {path}, line 12: duplicate feature id 'P3' (first on line 4)"
+    )
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate"],                                               # neither FILE nor --paper
+        ["evaluate", str(TABLE4), "--paper"],                       # both
+        ["evaluate", "--paper", "--calibration", "paper-table3", "--no-compensation"],
+        ["evaluate", "--paper", "--fit", "lsq"],
+        ["evaluate", "--paper", "--samples", "0"],
+        ["evaluate", "--paper", "--program", "no-such-program"],
+        ["evaluate", "--paper", "--calibration", "/nonexistent/cal.json"],
+        ["evaluate", "/nonexistent/m.csv", "--no-compensation"],
+        ["frobnicate"],
+        ["bench"],
+        [],
+    ],
+)
+def test_usage_errors_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip() != ""
+
+
+def test_help_and_version_exit_0(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--help"]) == 0
+    assert "evaluate" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert main(["bench", "evaluate", "--help"]) == 0
+
+
+def _golden_files(tmp_path: Path, n: int) -> list[str]:
+    """Golden-sample placements measured in a simulated cell, written as the CLI takes them."""
+    world = World(seed=11, sensor_noise_mm=0.01)
+    rng = np.random.default_rng(5)
+    nominal = WorldPlacement.nominal_fixture()
+    shifts = [(0, 0, 0), (250, 150, 8), (-250, -150, -8), (200, -200, 15), (-150, 250, -15)]
+    reference = tmp_path / "reference.csv"
+    write_point_csv(reference, world.golden.reference_mm())
+    args: list[str] = []
+    for i, (dx, dy, rz) in enumerate(shifts[:n]):
+        placement = WorldPlacement(
+            Rotation.from_euler("z", rz, degrees=True) * nominal.rotation,
+            nominal.translation_mm + np.array([dx, dy, 0.0]),
+        )
+        raw = world.raw_measurements(Load(world.golden, placement), rng)
+        path = tmp_path / f"golden{i}.csv"
+        World.write_raw_csv(path, raw)
+        args += ([str(path)] if i == 0 else ["--golden", str(path)]) + ["--reference",
+                                                                        str(reference)]
+    return args
+
+
+def test_calibrate_writes_a_loadable_file(tmp_path: Path) -> None:
+    out = tmp_path / "cal.json"
+    proc = _run("calibrate", *_golden_files(tmp_path, 4), "--out", str(out), "--name", "cell-7",
+                "--sensor-noise-mm", "0.01")
+    assert proc.returncode == 0, proc.stderr
+    cal = load_calibration(out)
+    assert cal.name == "cell-7" and cal.sensor_noise_mm == 0.01
+    assert cal.covariance is not None
+    text = proc.stdout
+    for word in ("k_x1", "std. uncertainty", "condition number", "rank", "residuals before",
+                 "residuals after", "unidentifiable"):
+        assert word in text
+    rms = {}
+    for line in text.splitlines():
+        if line.startswith("residuals "):
+            rms[line.split()[1]] = float(line.split("rms ")[1].split()[0])
+    assert rms["after"] < rms["before"] / 5
+    # The new file works for evaluation.
+    evaluated = _run("evaluate", "--paper", "--calibration", str(out), "--json")
+    assert evaluated.returncode == 0, evaluated.stderr
+    doc = json.loads(evaluated.stdout)
+    assert doc["calibration"]["name"] == "cell-7"
+    assert len(doc["uncertainty"]["sampled_parameters"]) > 0
+
+
+def test_calibrate_json_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = _golden_files(tmp_path, 3)
+    out = tmp_path / "c.json"
+    assert main(["calibrate", *args, "--out", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["rms_after_mm"] < doc["rms_before_mm"]
+    assert set(doc["free"]) | set(doc["fixed"]) == set(doc["parameters"])
+    # A golden file without its reference.
+    assert main(["calibrate", args[0], "--golden", args[0], "--reference", args[2],
+                 "--out", str(out)]) == 2
+    assert "needs its --reference" in capsys.readouterr().err
+    # A reference lacking points the golden file has.
+    short_ref = tmp_path / "short.csv"
+    with (tmp_path / "reference.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    short_ref.write_text("\n".join(",".join(r) for r in rows[:-3]) + "\n")
+    assert main(["calibrate", args[0], "--reference", str(short_ref), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"cellctl: error: {short_ref}") and "missing feature" in err
+
+
+def test_bench_evaluate_prints_json() -> None:
+    proc = _run("bench", "evaluate", "--json", "--repeat", "2")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["repeat"] == 2 and doc["calibration"] == "paper-table3"
+    for mode in ("with_uncertainty", "without_uncertainty"):
+        assert set(doc[mode]) == {"kabsch", "simplex", "minimax"}
+        for entry in doc[mode].values():
+            assert entry["median_ms"] > 0 and entry["p95_ms"] >= entry["min_ms"]
+        assert doc[mode]["kabsch"]["ratio_to_kabsch"] == 1.0
+    assert doc["with_uncertainty"]["kabsch"]["median_ms"] > \
+        doc["without_uncertainty"]["kabsch"]["median_ms"]
+
+
+def test_bench_evaluate_table(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "evaluate", "--repeat", "1", "--no-compensation"]) == 0
+    out = capsys.readouterr().out
+    assert "uncertainty included" in out and "uncertainty excluded" in out
+    assert "minimax" in out
