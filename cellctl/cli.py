@@ -109,7 +109,7 @@ def format_evaluation(result: EvaluationResult) -> str:
     lines.append("")
     header = (
         f"{'feature':<8}{'axis':<5}{'nominal':>10}{'measured':>10}{'deviation':>10}"
-        f"{'tol +-':>8}{'U':>8}  {'axis':<10}{'feature':<10}"
+        f"{'tol +-':>8}{'U':>8}  {'axis':<10}{'feature'}"
     )
     lines += [header, "-" * len(header)]
     for feature in result.features:
@@ -122,7 +122,7 @@ def format_evaluation(result: EvaluationResult) -> str:
                 f"{_fmt(float(feature.deviation_mm[axis]), 10)}"
                 f"{_fmt(float(feature.tolerance_mm[axis]), 8)}"
                 f"{_fmt(float(feature.uncertainty_mm[axis]), 8)}"
-                f"  {feature.axis_status[axis]:<10}{feature.status.upper() if first else '':<10}"
+                f"  {feature.axis_status[axis]:<10}{feature.status.upper() if first else ''}"
             )
     lines.append("-" * len(header))
     decision = result.decision.decision.upper()
@@ -174,14 +174,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_at_least(1)
 
 
 def _nonnegative_float(text: str) -> float:
@@ -231,7 +237,7 @@ def _build_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--uncertain-policy", choices=UNCERTAIN_POLICIES,
         help="what an 'uncertain' characteristic means for the part (default: the program's)",
     )
-    p.add_argument("--samples", type=_positive_int, metavar="N",
+    p.add_argument("--samples", type=_int_at_least(2), metavar="N",
                    help="Monte Carlo samples (default: the program's)")
     p.add_argument("--seed", type=int, metavar="N",
                    help="Monte Carlo seed (default: the program's)")

@@ -8,7 +8,7 @@ in millimetres, rotations in degrees, at this interface (the units of the PLC's 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -18,7 +18,7 @@ DEFAULT_TIMEOUT_S: float = 5.0
 """The one default timeout for a driver call (seconds)."""
 
 
-class LinkState(str, Enum):
+class LinkState(StrEnum):
     """State of a device link, reported in status."""
 
     DISCONNECTED = "disconnected"

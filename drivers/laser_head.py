@@ -404,7 +404,7 @@ class SerialLaserHead:
         return DeviceFault(msg, code=reply.code)
 
     def _no_reply(
-        self, command: Command, mark: tuple[int, int, int], attempts: int, started: float,
+        self, command: Command, mark: tuple[int, int, int], attempts: str, started: float,
         executed: bool | None, detail: str = "",
     ) -> DriverError:
         noise, rejected, unattributed = (
@@ -413,7 +413,7 @@ class SerialLaserHead:
         elapsed = time.monotonic() - started
         msg = (
             f"no valid reply from the laser head to {command.text} "
-            f"({attempts} attempt(s), {elapsed:.3f} s)"
+            f"({attempts}, {elapsed:.3f} s)"
         )
         if detail:
             msg += f"; {detail}"
@@ -453,7 +453,7 @@ class SerialLaserHead:
             if not reply.ok:
                 raise self._refused(reply, command)
             return reply
-        raise self._no_reply(command, mark, attempts, started, executed)
+        raise self._no_reply(command, mark, f"{attempts} attempt(s)", started, executed)
 
     def _learn(self, rep: StatusReport) -> None:
         self._exposure_us = rep.exposure_us
@@ -496,14 +496,14 @@ class SerialLaserHead:
         """The action's reply did not come: ask the head whether it performed it."""
         self._last_action_known = False
         accept = {seq}
-        attempts = 1
+        checks = 0
         for _ in range(self.settings.query_retries + 1):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
             stat_seq = self._alloc_seq()
             accept.add(stat_seq)
-            attempts += 1
+            checks += 1
             reply = await self._exchange(
                 link, encode_request(stat_seq, Command.query_status()), accept,
                 min(self.settings.effective_reply_timeout_s, remaining),
@@ -527,7 +527,7 @@ class SerialLaserHead:
                 return _reply_from_status(seq, command, rep)
             if rep.last_action_seq == prev:
                 raise self._no_reply(
-                    command, mark, attempts, started, False,
+                    command, mark, f"sent once, {checks} STAT? check(s)", started, False,
                     f"the head reports it did not perform it (seq {seq:02X}); it was not resent",
                 )
             self._last_action_known = False
@@ -539,7 +539,7 @@ class SerialLaserHead:
                 executed=None,
             )
         raise self._no_reply(
-            command, mark, attempts, started, None,
+            command, mark, f"sent once, {checks} STAT? check(s)", started, None,
             f"could not learn whether the head performed it (seq {seq:02X}); it was not resent",
         )
 

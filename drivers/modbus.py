@@ -406,7 +406,11 @@ class ModbusLink:
         self.config = config
         self._state = LinkState.DISCONNECTED
         self._client: AsyncModbusTcpClient | None = None
-        self._drop: asyncio.Future[None] | None = None
+        # Completed with the error that took the link down; pending requests fail with it.
+        self._drop: asyncio.Future[DriverError] | None = None
+        # One request on the wire at a time, so that the request timeout measures the peer
+        # and not the queue (pymodbus serializes too, but inside its own timeout).
+        self._io_lock = asyncio.Lock()
         self._down_error: DriverError = NotConnectedError(f"{config.name}: not connected")
         self._supervisor: asyncio.Task[None] | None = None
         self._wake = asyncio.Event()
@@ -481,17 +485,18 @@ class ModbusLink:
 
     async def _open(self, timeout_s: float) -> None:
         cfg = self.config
-        drop: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        drop: asyncio.Future[DriverError] = asyncio.get_running_loop().create_future()
 
         def on_connect(up: bool) -> None:
             # pymodbus leaves a pending request waiting for its timeout when the peer closes
             # the link; this callback fails it at once.
             if up:
                 return
+            err = NotConnectedError(f"{cfg.name}: link dropped by the peer")
             if self._drop is drop:
-                self._mark_down(NotConnectedError(f"{cfg.name}: link dropped by the peer"))
+                self._mark_down(err)
             elif not drop.done():
-                drop.set_result(None)
+                drop.set_result(err)
 
         client = AsyncModbusTcpClient(
             cfg.host, port=cfg.port, name=cfg.name,
@@ -546,13 +551,13 @@ class ModbusLink:
         self._up.set()
 
     def _close_client(self, err: DriverError) -> None:
+        self._down_error = err
         client, self._client = self._client, None
         drop, self._drop = self._drop, None
         if drop is not None and not drop.done():
-            drop.set_result(None)
+            drop.set_result(err)
         if client is not None:
             client.close()
-        self._down_error = err
 
     def _mark_down(self, err: DriverError) -> None:
         if self._state is not LinkState.CONNECTED:
@@ -566,7 +571,7 @@ class ModbusLink:
     # -- requests ------------------------------------------------------------------------
 
     async def _request(
-        self, client: AsyncModbusTcpClient, drop: asyncio.Future[None], op: _Op,
+        self, client: AsyncModbusTcpClient, drop: asyncio.Future[DriverError], op: _Op,
         timeout_s: float, *, what: str,
     ) -> ModbusPDU:
         name = self.config.name
@@ -585,7 +590,8 @@ class ModbusLink:
             with contextlib.suppress(BaseException):
                 await task
             if drop.done():
-                raise NotConnectedError(f"{name}: link dropped during {what}")
+                cause = drop.result()
+                raise type(cause)(f"{name}: {what} abandoned: {cause}")
             raise CommandTimeout(f"{name}: no reply to {what} within {timeout_s:.3g} s")
         try:
             pdu = task.result()
@@ -605,21 +611,33 @@ class ModbusLink:
         return pdu
 
     async def _execute(self, op: _Op, timeout_s: float, what: str) -> ModbusPDU:
-        if self._state is not LinkState.CONNECTED or self._client is None or self._drop is None:
+        if self._state is not LinkState.CONNECTED:
             raise self._down()
-        limit = self.config.request_timeout_s
-        effective = min(limit, timeout_s)
+        deadline = time.monotonic() + timeout_s
         try:
-            return await self._request(self._client, self._drop, op, effective, what=what)
-        except CommandTimeout as exc:
-            # Only the link's own request timeout is evidence of a silent peer; a caller's
-            # shorter deadline is not.
-            if effective >= limit:
+            await asyncio.wait_for(self._io_lock.acquire(), max(timeout_s, 0.0))
+        except TimeoutError:
+            raise CommandTimeout(
+                f"{self.config.name}: {what}: link busy for {timeout_s:.3g} s"
+            ) from None
+        try:
+            if self._state is not LinkState.CONNECTED or self._client is None or not self._drop:
+                raise self._down()
+            limit = self.config.request_timeout_s
+            effective = min(limit, deadline - time.monotonic())
+            try:
+                return await self._request(self._client, self._drop, op, effective, what=what)
+            except CommandTimeout as exc:
+                # Only the link's own request timeout is evidence of a silent peer; a
+                # caller's shorter deadline is not.
+                if effective >= limit:
+                    self._mark_down(exc)
+                raise
+            except NotConnectedError as exc:
                 self._mark_down(exc)
-            raise
-        except NotConnectedError as exc:
-            self._mark_down(exc)
-            raise
+                raise
+        finally:
+            self._io_lock.release()
 
     async def read(self, address: int, count: int, timeout_s: float) -> list[int]:
         """Read ``count`` holding registers (FC3) as 16-bit words."""

@@ -159,6 +159,7 @@ def test_bad_file_in_a_subprocess(tmp_path: Path) -> None:
         ["evaluate", "--paper", "--calibration", "paper-table3", "--no-compensation"],
         ["evaluate", "--paper", "--fit", "lsq"],
         ["evaluate", "--paper", "--samples", "0"],
+        ["evaluate", "--paper", "--samples", "1"],
         ["evaluate", "--paper", "--program", "no-such-program"],
         ["evaluate", "--paper", "--calibration", "/nonexistent/cal.json"],
         ["evaluate", "/nonexistent/m.csv", "--no-compensation"],

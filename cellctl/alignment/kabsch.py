@@ -111,3 +111,87 @@ def kabsch_batch(
     check_not_collinear(design, "design_mm points")
     w = _validate_weights(weights, design.shape[0])
     return _kabsch_core(measured, design, w)
+
+
+def refine_fit_batch(
+    measured_mm: ArrayLike,
+    design_mm: ArrayLike,
+    start: RigidTransform,
+    *,
+    iterations: int = 3,
+) -> tuple[FloatArray, FloatArray]:
+    """Least-squares poses of many point sets that lie close to one known fit (Monte Carlo).
+
+    ``measured_mm`` (B, N, 3) are perturbed copies of a point set whose least-squares pose onto
+    ``design_mm`` (N, 3) is ``start`` (e.g. the trials of a GUM-S1 Monte Carlo, perturbed by
+    ~0.02 mm). Each set's pose is solved by Gauss-Newton from ``start`` with the rotation taken
+    about the current centroid, which decouples it from the translation: per step
+    tau = -mean(r) and omega = -I^-1 sum(v_i x r_i), with v the centred points, r the residuals
+    and I = sum(|v|^2 1 - v v^T) the points' inertia tensor. I of ``start`` is used for every
+    step and set: it only scales the step, so the fixed point is still the exact least-squares
+    condition sum(v_i x r_i) = 0, and the convergence is linear at the rate of the relative
+    change of I (~1e-5 for such perturbations): three steps reach the rounding floor.
+
+    It does the same job as :func:`kabsch_batch` (the tests check agreement to 1e-9 mm), about
+    4x faster, because a batch of 3x3 SVDs costs more than a few array products.
+    Returns rotations (B, 3, 3) and translations (B, 3): design ~= R @ measured + t.
+    """
+    measured = np.asarray(measured_mm, dtype=np.float64)
+    design = np.asarray(design_mm, dtype=np.float64)
+    if measured.ndim != 3 or measured.shape[1:] != design.shape or design.shape[-1] != 3:
+        raise FitError(
+            f"refine_fit_batch needs measured (B, N, 3) and design (N, 3) with the same N, got "
+            f"{measured.shape} and {design.shape}"
+        )
+    if not np.isfinite(measured).all():
+        raise FitError("refine_fit_batch: measured points contain NaN or inf")
+    if iterations < 1:
+        raise FitError(f"iterations must be >= 1, got {iterations}")
+    points = measured @ start.rotation.T + start.translation_mm
+    v0 = points.mean(axis=0)  # the mean point set, mapped by start: its inertia serves all
+    v0 = v0 - v0.mean(axis=0)
+    inertia = np.sum(v0 * v0) * np.eye(3) - v0.T @ v0
+    inv = np.linalg.inv(inertia)
+    # Component-major layout: p[k] is (N, B) for coordinate k, so every operation runs over
+    # long contiguous rows; numpy's per-call overhead on (B, N, 3) arrays with a last axis of
+    # 3 made the same algorithm slower than the batched SVD.
+    p = np.ascontiguousarray(np.moveaxis(points, (0, 1, 2), (2, 1, 0)))   # (3, N, B)
+    d = design.T[:, :, None]                                              # (3, N, 1)
+    b = measured.shape[0]
+    rot = np.broadcast_to(start.rotation[:, :, None], (3, 3, b)).copy()   # rot[i, j] is (B,)
+    trans = np.broadcast_to(start.translation_mm[:, None], (3, b)).copy()
+    for _ in range(iterations):
+        centroid = p.mean(axis=1)                                         # (3, B)
+        v = p - centroid[:, None, :]
+        r = p - d
+        torque = np.stack([
+            (v[1] * r[2] - v[2] * r[1]).sum(axis=0),
+            (v[2] * r[0] - v[0] * r[2]).sum(axis=0),
+            (v[0] * r[1] - v[1] * r[0]).sum(axis=0),
+        ])                                                                # (3, B)
+        omega = -(inv @ torque)
+        tau = -r.mean(axis=1)
+        step = _rodrigues_components(omega)                               # (3, 3, B)
+        # p -> step (p - centroid) + centroid + tau, composed onto the running pose.
+        shift = centroid + tau - np.einsum("ijb,jb->ib", step, centroid)
+        p = np.einsum("ijb,jnb->inb", step, p) + shift[:, None, :]
+        rot = np.einsum("ijb,jkb->ikb", step, rot)
+        trans = np.einsum("ijb,jb->ib", step, trans) + shift
+    return np.ascontiguousarray(np.moveaxis(rot, 2, 0)), np.ascontiguousarray(trans.T)
+
+
+def _rodrigues_components(omega: FloatArray) -> FloatArray:
+    """Rotation matrices as (3, 3, B) of rotation vectors (3, B) in rad (Rodrigues' formula)."""
+    wx, wy, wz = omega
+    theta2 = wx * wx + wy * wy + wz * wz
+    small = theta2 < 1e-8
+    safe2 = np.where(small, 1.0, theta2)
+    safe = np.sqrt(safe2)
+    # Series of sin(t)/t and (1 - cos t)/t^2 below 1e-4 rad; truncation error below 1e-18.
+    s = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    c = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / safe2)
+    return np.array([
+        [1.0 - c * (wy * wy + wz * wz), c * wx * wy - s * wz, c * wx * wz + s * wy],
+        [c * wx * wy + s * wz, 1.0 - c * (wx * wx + wz * wz), c * wy * wz - s * wx],
+        [c * wx * wz - s * wy, c * wy * wz + s * wx, 1.0 - c * (wx * wx + wy * wy)],
+    ])

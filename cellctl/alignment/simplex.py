@@ -14,6 +14,9 @@ is the paper's method and the bench compares it with the closed form.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
@@ -52,6 +55,47 @@ def regular_simplex(x0: ArrayLike, size: float) -> FloatArray:
     steps = np.full((n, n), q)
     np.fill_diagonal(steps, p)
     return np.vstack([base, base + steps])
+
+
+def _sum_of_squares_objective(
+    q_c: FloatArray, d_c: FloatArray, length_mm: float
+) -> Callable[[FloatArray], float]:
+    """f(x) = sum_i |R(x[:3]/L) q_i + x[3:] - d_i|^2 (mm^2) for the few points of a part.
+
+    Nelder-Mead calls this a few hundred times per fit, on 4 points: numpy's per-call overhead
+    (and scipy's Rotation) would dominate, so the rotation (Rodrigues' formula) and the sum are
+    written on Python floats. It is the same residual form as ``LocalPose.moved`` (no expanded
+    closed form, whose cancellation of ~1e6 mm^2 terms would cost the ~1e-7 mm agreement with
+    Kabsch); ``tests/unit/test_alignment.py`` checks it against the numpy form.
+    """
+    pairs = list(zip(q_c.tolist(), d_c.tolist(), strict=True))
+    inv_l = 1.0 / length_mm
+
+    def objective(x: FloatArray) -> float:
+        a, b, c, tx, ty, tz = x.tolist()
+        a, b, c = a * inv_l, b * inv_l, c * inv_l
+        th2 = a * a + b * b + c * c
+        if th2 < 1e-8:
+            # Series of sin(t)/t and (1 - cos t)/t^2; truncation error below 1e-18.
+            s, cc = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+        else:
+            th = math.sqrt(th2)
+            s, cc = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+        r00, r11, r22 = 1.0 - cc * (b * b + c * c), 1.0 - cc * (a * a + c * c), 1.0 - cc * (
+            a * a + b * b
+        )
+        r01, r10 = cc * a * b - s * c, cc * a * b + s * c
+        r02, r20 = cc * a * c + s * b, cc * a * c - s * b
+        r12, r21 = cc * b * c - s * a, cc * b * c + s * a
+        total = 0.0
+        for (px, py, pz), (ex, ey, ez) in pairs:
+            u = r00 * px + r01 * py + r02 * pz + tx - ex
+            v = r10 * px + r11 * py + r12 * pz + ty - ey
+            w = r20 * px + r21 * py + r22 * pz + tz - ez
+            total += u * u + v * v + w * w
+        return total
+
+    return objective
 
 
 def fit_simplex(
@@ -94,9 +138,7 @@ def fit_simplex(
     q_c = initial.apply(measured) - pose.center_mm
     d_c = design - pose.center_mm
 
-    def objective(x: FloatArray) -> float:
-        r = q_c @ pose.rotation(x).T + (x[3:] - d_c)
-        return float(np.einsum("ij,ij->", r, r))
+    objective = _sum_of_squares_objective(q_c, d_c, pose.length_mm)
 
     options = {"xatol": xatol, "fatol": fatol, "maxiter": int(maxiter),
                "maxfev": 10 * int(maxiter)}

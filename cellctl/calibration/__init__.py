@@ -1,1 +1,1 @@
-"""Calibration of the gantry installation-error model from a golden sample, and calibration files."""
+"""Calibration of the gantry installation-error model from a golden sample; calibration files."""

@@ -18,7 +18,8 @@ Faults (from the shared :class:`~drivers.sim.faults.FaultInjector`):
 Beyond the fault contract, :meth:`SimLaserHead.lose_next_replies` and
 :meth:`SimLaserHead.lose_next_requests` are deterministic test instruments for the two cases a
 host must tell apart: a command performed whose reply was lost, and a command that never
-arrived; :meth:`SimLaserHead.delay_next_reply` makes a reply arrive late. The head's
+arrived; :meth:`SimLaserHead.delay_next_reply` makes a reply arrive late and
+:meth:`SimLaserHead.split_next_reply` sends one with a pause inside. The head's
 physical inputs (temperature, interlock, hardware fault, the range seen by the sensor) are
 settable to exercise its error codes.
 """
@@ -26,6 +27,7 @@ settable to exercise its error codes.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import random
 import re
@@ -57,6 +59,8 @@ from drivers.laser_protocol import (
     format_range,
 )
 from drivers.sim.faults import FaultInjector
+
+_log = logging.getLogger(__name__)
 
 OVERTEMP_LIMIT_C: float = 60.0
 """Above this head temperature the head forces the laser off and reports OVERTEMP."""
@@ -125,6 +129,7 @@ class SimLaserHead:
         self._lose_replies = 0
         self._lose_requests = 0
         self._reply_delays: list[float] = []
+        self._reply_splits: list[float] = []
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._master = -1
@@ -309,6 +314,12 @@ class SimLaserHead:
         with self._lock:
             self._reply_delays.append(delay_s)
 
+    def split_next_reply(self, gap_s: float) -> None:
+        """Send the next reply in two halves with a pause of ``gap_s`` between them (a head
+        that violates the protocol's contiguous-frame rule, or a stalled adapter)."""
+        with self._lock:
+            self._reply_splits.append(gap_s)
+
     # -- serving -----------------------------------------------------------------------------
 
     def _serve(self) -> None:
@@ -373,7 +384,11 @@ class SimLaserHead:
             if lose_request:
                 self._record(item, ok=False, delivered=False, reply=b"")
                 continue
-            reply, ok = self._execute(item)
+            try:
+                reply, ok = self._execute(item)
+            except Exception:  # a bug here must not kill the head's thread
+                _log.exception("simulated laser head failed on %s", item)
+                reply, ok = encode_error(item.seq, ErrorCode.HARDWARE, "INTERNAL"), False
             with self._lock:
                 lose_reply = self._lose_replies > 0
                 if lose_reply:
@@ -381,9 +396,17 @@ class SimLaserHead:
             self._record(item, ok=ok, delivered=not lose_reply, reply=reply)
             with self._lock:
                 delay = self._reply_delays.pop(0) if self._reply_delays else 0.0
+                gap = self._reply_splits.pop(0) if self._reply_splits else 0.0
             if delay:
                 self._stop.wait(delay)
-            if not lose_reply:
+            if lose_reply:
+                continue
+            if gap:
+                half = len(reply) // 2
+                self._write_raw(reply[:half])
+                self._stop.wait(gap)
+                self._write_raw(reply[half:])
+            else:
                 self._write(reply)
 
     def _record(self, req: Request, *, ok: bool, delivered: bool, reply: bytes) -> None:

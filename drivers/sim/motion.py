@@ -88,7 +88,7 @@ class MotionPlan:
 
     @property
     def t_end(self) -> float:
-        return self.t0 + self.duration
+        return float((self.t0 + self.ends).max(initial=self.t0))
 
     def done(self, t: float) -> bool:
         return t >= self.t_end
@@ -109,7 +109,8 @@ class MotionPlan:
         a0 = self.acc[axis, seg]
         v = self.vel[axis, seg] + a0 * dt
         p = self.pos[axis, seg] + self.vel[axis, seg] * dt + 0.5 * a0 * dt * dt
-        finished = rel[None, :] >= self.ends[:, None]
+        # Compared in absolute time so that state() agrees with done() to the last bit.
+        finished = np.atleast_1d(tt)[None, :] >= (self.t0 + self.ends)[:, None]
         p = np.where(finished, self.final[:, None], p)
         v = np.where(finished, 0.0, v)
         if tt.ndim == 0:

@@ -8,6 +8,7 @@ ProtocolError or return a value whose canonical encoding is exactly the text rec
 
 from __future__ import annotations
 
+import itertools
 import time
 
 from hypothesis import HealthCheck, given, settings
@@ -120,7 +121,7 @@ def dirty_streams(draw: st.DrawFn, frames: st.SearchStrategy[bytes]) -> tuple[by
 
 def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
     points = sorted({c % (len(data) + 1) for c in cuts} | {0, len(data)})
-    return [data[a:b] for a, b in zip(points, points[1:], strict=False)]
+    return [data[a:b] for a, b in itertools.pairwise(points)]
 
 
 def reencode_reply(reply: Reply) -> bytes:
@@ -204,24 +205,31 @@ def test_truncated_frames_are_never_accepted(frame: bytes, cut: int) -> None:
     assert [i for i in items if isinstance(i, Reply)] == [Reply(0x5A, True, (("CNT", "1"),))]
 
 
-_FIELD_VALUES = {
-    "LASER": st.sampled_from(["0", "1", "2", "01", ""]),
-    "EXP": st.integers(-5, 200_000).map(str) | st.sampled_from(["0500", "1e3", "+10"]),
-    "TEMP": st.sampled_from(["+35.2", "-0.0", "+000.5", "35.2", "+35", "+1000.0", "-99.9"]),
-    "ERR": st.integers(0, 150).map(str) | st.just("00"),
-    "CNT": st.integers(0, 2**33).map(str) | st.just("007"),
-    "LAST": st.sampled_from(["--", "00", "FF", "1a", "100", "-"]),
+_ODD_VALUES = {
+    "LASER": st.sampled_from(["2", "01", "-1", "T"]),
+    "EXP": st.integers(-5, 200_000).map(str) | st.sampled_from(["0500", "1e3", "+10", "9"]),
+    "TEMP": st.sampled_from(["+000.5", "+05.0", "35.2", "+35", "+1000.0", "+3.25", "+-1.0"]),
+    "ERR": st.integers(0, 150).map(str) | st.sampled_from(["00", "07"]),
+    "CNT": st.integers(2**32 - 2, 2**33).map(str) | st.sampled_from(["007", "00"]),
+    "LAST": st.sampled_from(["1a", "100", "-", "0", "G0"]),
 }
 
 
+@st.composite
+def status_fields(draw: st.DrawFn) -> list[tuple[str, str]]:
+    """Mostly-valid STAT? fields: a true report with a few values replaced by odd ones,
+    sometimes a field dropped, in any order."""
+    fields = dict(draw(status_reports).fields())
+    for key in draw(st.lists(st.sampled_from(sorted(_ODD_VALUES)), max_size=2, unique=True)):
+        fields[key] = draw(_ODD_VALUES[key])
+    if draw(st.integers(0, 5)) == 0:
+        del fields[draw(st.sampled_from(sorted(fields)))]
+    return draw(st.permutations(list(fields.items())))
+
+
 @FUZZ
-@given(st.fixed_dictionaries({k: v for k, v in _FIELD_VALUES.items()}), st.data())
-def test_status_decoding_is_all_or_nothing(
-    values: dict[str, str], data: st.DataObject
-) -> None:
-    keys = data.draw(st.permutations(list(values)))
-    keys = keys[: data.draw(st.integers(4, len(keys)))]
-    fields = [(k, values[k]) for k in keys if values[k]]
+@given(status_fields())
+def test_status_decoding_is_all_or_nothing(fields: list[tuple[str, str]]) -> None:
     (reply,) = ReplyParser().feed(encode_ok(0x11, fields))
     assert isinstance(reply, Reply)
     try:

@@ -440,3 +440,61 @@ def test_bad_weights() -> None:
         fit_kabsch(M4, D4, weights=[1.0, -1.0, 1.0, 1.0])
     with pytest.raises(FitError, match="at least 3 points need a positive weight"):
         fit_kabsch(M4, D4, weights=[1.0, 0.0, 0.0, 1.0])
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(-5.0, 5.0), min_size=6, max_size=6),
+    st.integers(0, 2**31 - 1),
+)
+def test_simplex_fast_objective_equals_numpy_residual_form(x: list[float], seed: int) -> None:
+    # The float-level objective of fit_simplex must equal sum |R q + tau - d|^2 computed with
+    # scipy's Rotation (the rotation parameters are mm of arc at the radius of gyration).
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.alignment.simplex import _sum_of_squares_objective
+
+    rng = np.random.default_rng(seed)
+    q_c = rng.uniform(-700.0, 700.0, (4, 3))
+    d_c = rng.uniform(-700.0, 700.0, (4, 3))
+    length = 675.0
+    xv = np.asarray(x, dtype=np.float64)
+    rot = Rotation.from_rotvec(xv[:3] / length).as_matrix()
+    r = q_c @ rot.T + xv[3:] - d_c
+    expected = float(np.sum(r * r))
+    got = _sum_of_squares_objective(q_c, d_c, length)(xv)
+    assert got == pytest.approx(expected, rel=1e-12, abs=1e-9)
+
+
+def test_refine_fit_batch_equals_kabsch_batch() -> None:
+    # Monte Carlo trials around one fit: the Gauss-Newton refinement must land on the same
+    # least-squares optimum as the batched SVD, to 1e-9 mm at the points and far beyond them.
+    from cellctl.alignment.kabsch import refine_fit_batch
+
+    rng = np.random.default_rng(7)
+    rot0 = Rotation.random(random_state=3).as_matrix()
+    measured = D4 @ rot0.T + np.array([750.0, 705.0, 390.0]) + rng.normal(0.0, 0.5, (4, 3))
+    trials = measured + rng.normal(0.0, 0.05, (500, 4, 3))
+    start = fit_kabsch(measured, D4).transform
+    r1, t1 = kabsch_batch(trials, D4)
+    r2, t2 = refine_fit_batch(trials, D4, start)
+    far = np.array([[1500.0, -1500.0, 800.0], [0.0, 0.0, 0.0]])
+    p1 = np.einsum("bij,nj->bni", r1, far) + t1[:, None, :]
+    p2 = np.einsum("bij,nj->bni", r2, far) + t2[:, None, :]
+    assert np.abs(p1 - p2).max() < 1e-9
+    # One step only is visibly not converged: the test can tell a broken iteration.
+    r3, t3 = refine_fit_batch(trials, D4, start, iterations=1)
+    p3 = np.einsum("bij,nj->bni", r3, far) + t3[:, None, :]
+    assert np.abs(p1 - p3).max() > 1e-12
+
+
+def test_refine_fit_batch_bad_inputs() -> None:
+    from cellctl.alignment.kabsch import refine_fit_batch
+
+    start = RigidTransform.identity()
+    with pytest.raises(FitError, match="same N"):
+        refine_fit_batch(np.zeros((5, 3, 3)), D4, start)
+    bad = np.broadcast_to(D4, (3, 4, 3)).copy()
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(FitError, match="NaN"):
+        refine_fit_batch(bad, D4, start)
