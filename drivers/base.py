@@ -59,6 +59,9 @@ class GantryStatus:
 
 @dataclass(frozen=True)
 class ScaraStatus:
+    """SCARA status. ``joints_deg`` holds J1, J2, J4 in degrees and J3 (the linear quill) in
+    mm, in joint order, as the register map (docs/plc-register-map.md) reports them."""
+
     ready: bool
     busy: bool
     in_position: bool

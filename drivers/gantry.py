@@ -274,7 +274,8 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         ``x_mm`` is the middle of the beam (mean of X1 and X2). Raises LimitError (nothing
         sent) outside the soft limits; EmergencyStop, InterlockOpen, AxisAlarm, SkewFault,
         HeartbeatLost, NotConnectedError as they happen; CommandTimeout if not in position
-        within the timeout (the gantry is then stopped).
+        within the timeout (the gantry is then stopped). Axes still braking after an alarm
+        or STOP are waited for. Cancelling the call does not stop the gantry: call stop().
         """
         target = (float(x_mm), float(y_mm), float(z_mm), float(r_deg))
         self.soft_limits.check(target)

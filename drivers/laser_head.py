@@ -15,7 +15,8 @@ Behaviour (each call has one overall deadline, ``timeout_s`` or DEFAULT_TIMEOUT_
   reply to an earlier request is never taken for the current one.
 * The reply parser drops noise until the next start character and discards frames with a bad
   checksum or grammar (:mod:`drivers.laser_protocol`); payloads are decoded only whole.
-* Queries (``STAT?``, ``EXP?``, ``ID?``, ``RANGE?``) are retried up to ``query_retries`` times.
+* Queries (``STAT?``, ``EXP?``, ``ID?``, ``RANGE?``, ``MEAS?``) are retried up to
+  ``query_retries`` times.
 * Actions (``LASER``, ``EXP <us>``, ``TRIG``) are sent once, never repeated. If their reply does
   not come, the driver asks ``STAT?``: the head reports the sequence number of the last action
   it performed, so a lost reply (performed: the result is recovered from the status) is told
@@ -23,7 +24,8 @@ Behaviour (each call has one overall deadline, ``timeout_s`` or DEFAULT_TIMEOUT_
   again). If even that fails the call fails with ``executed=None`` (unknown).
 * Failures without any reply raise :class:`LaserCommandTimeout`, failures where corrupt bytes
   were seen raise :class:`LaserProtocolError`; error replies raise :class:`LaserProtocolError`
-  (request refused, codes 1..9) or :class:`~drivers.errors.DeviceFault` (head state, 10..).
+  (request refused, codes 1..9) or :class:`~drivers.errors.DeviceFault` (head state, 10..;
+  :class:`NoFeatureError` for 11, no feature point in the measuring range).
 * When the port drops, the pending call fails with NotConnectedError at once, the link goes to
   RECONNECTING and a background task reopens the port with exponential backoff; nothing but the
   ``ID?``/``STAT?`` handshake is sent on reconnect, no command is replayed.
@@ -59,6 +61,7 @@ from drivers.laser_protocol import (
     Command,
     ErrorCode,
     HeadIdentity,
+    PointMeasurement,
     Rejected,
     Reply,
     ReplyParser,
@@ -67,6 +70,7 @@ from drivers.laser_protocol import (
     decode_exposure,
     decode_identity,
     decode_laser,
+    decode_point,
     decode_range,
     decode_status,
     decode_trigger,
@@ -75,6 +79,9 @@ from drivers.laser_protocol import (
 )
 
 SUPPORTED_BAUDRATES: tuple[int, ...] = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+
+_ACQUIRING_VERBS = frozenset({"TRIG", "MEAS?"})
+"""Commands whose reply comes after an acquisition: their reply wait includes the exposure."""
 
 
 class LaserCommandTimeout(CommandTimeout):
@@ -85,6 +92,12 @@ class LaserCommandTimeout(CommandTimeout):
     def __init__(self, message: str, *, executed: bool | None = None):
         super().__init__(message)
         self.executed = executed
+
+
+class NoFeatureError(DeviceFault):
+    """``MEAS?`` refused with code 11: the head found no feature point within its measuring
+    range (nothing at the stand-off point, the part is missing or far off its nominal place,
+    the stripe is lost). Nothing is wrong with the head; measuring elsewhere may succeed."""
 
 
 class LaserProtocolError(ProtocolError):
@@ -331,6 +344,19 @@ class SerialLaserHead:
         """One range reading in mm (``RANGE?``); None when no target is in range."""
         return decode_range(await self._call(Command.query_range(), timeout_s))
 
+    async def measurement(self, timeout_s: float | None = None) -> PointMeasurement:
+        """One feature-point measurement (``MEAS?``, a query: retried like the others): the
+        point in the SENSOR frame (mm) and its quality (0..100 %). Raises
+        :class:`NoFeatureError` when no feature is in the measuring range, DeviceFault
+        (code 10) when the laser is off, DeviceFault 20/30/40 in a head fault."""
+        return decode_point(await self._call(Command.query_point(), timeout_s))
+
+    async def measure_point(self, timeout_s: float | None = None) -> tuple[float, float, float]:
+        """The feature point (x, y, z) in the SENSOR frame, mm: :meth:`measurement` without
+        the quality. With the nominal mounting (sensor axes = cell axes, R = 0), the point's
+        raw cell reading is the gantry's actual position plus this vector."""
+        return (await self.measurement(timeout_s)).point_mm
+
     async def query_identity(self, timeout_s: float | None = None) -> HeadIdentity:
         ident = decode_identity(await self._call(Command.query_identity(), timeout_s))
         self._identity = ident
@@ -401,6 +427,8 @@ class SerialLaserHead:
         )
         if reply.code < 10:
             return LaserProtocolError(msg, executed=False, code=reply.code)
+        if reply.code == ErrorCode.NO_FEATURE:
+            return NoFeatureError(msg, code=reply.code)
         return DeviceFault(msg, code=reply.code)
 
     def _no_reply(
@@ -435,6 +463,9 @@ class SerialLaserHead:
         mark = self.stats.corruption()
         accept: set[int] = set()
         attempts = 0
+        wait = self.settings.effective_reply_timeout_s
+        if command.verb in _ACQUIRING_VERBS:
+            wait += (self._exposure_us or EXPOSURE_MAX_US) * 1e-6
         for attempt in range(self.settings.query_retries + 1):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -445,8 +476,7 @@ class SerialLaserHead:
             accept.add(seq)  # a late answer to an earlier attempt answers this call too
             attempts += 1
             reply = await self._exchange(
-                link, encode_request(seq, command), accept,
-                min(self.settings.effective_reply_timeout_s, remaining),
+                link, encode_request(seq, command), accept, min(wait, remaining)
             )
             if reply is None or reply.seq is None:
                 continue
@@ -471,7 +501,7 @@ class SerialLaserHead:
         seq = self._alloc_seq(avoid=prev)
         mark = self.stats.corruption()
         wait = self.settings.effective_reply_timeout_s
-        if command.verb == "TRIG":
+        if command.verb in _ACQUIRING_VERBS:
             wait += (self._exposure_us or EXPOSURE_MAX_US) * 1e-6
         remaining = deadline - time.monotonic()
         if remaining <= 0:

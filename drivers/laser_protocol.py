@@ -82,7 +82,8 @@ class ErrorCode(IntEnum):
     UNKNOWN_COMMAND = 3  # verb not known
     BAD_ARGUMENT = 4  # wrong number or format of arguments
     OUT_OF_RANGE = 5  # argument well-formed but outside its range
-    LASER_OFF = 10  # TRIG or RANGE? while the laser is off
+    LASER_OFF = 10  # TRIG, RANGE? or MEAS? while the laser is off
+    NO_FEATURE = 11  # MEAS?: no feature point within the measuring range
     INTERLOCK = 20  # laser enable input (safety circuit) open; laser forced off
     OVERTEMP = 30  # head temperature above limit; laser forced off
     HARDWARE = 40  # internal hardware fault (laser diode, sensor)
@@ -311,6 +312,10 @@ class Command:
     def query_range(cls) -> Command:
         return cls("RANGE?")
 
+    @classmethod
+    def query_point(cls) -> Command:
+        return cls("MEAS?")
+
 
 def check_exposure(exposure_us: int) -> int:
     """Validate an exposure time in microseconds; ValueError names the bad value."""
@@ -474,6 +479,7 @@ _BOOL = re.compile(r"[01]")
 # Canonical forms only (no leading zeros), so that a decoded value re-encodes to the same text.
 _TEMP = re.compile(r"[+-](?:0|[1-9][0-9]{0,2})\.[0-9]")
 _RANGE = re.compile(r"(?:0|[1-9][0-9]{0,3})\.[0-9]{3}")
+_COORD = re.compile(r"[+-](?:0|[1-9][0-9]{0,3})\.[0-9]{4}")
 _SEQ_OR_NONE = re.compile(r"[0-9A-F]{2}|--")
 _TOKEN = re.compile(r"[A-Za-z0-9._+-]{1,24}")
 
@@ -584,6 +590,64 @@ def decode_range(reply: Reply) -> float | None:
     if value == "NONE":
         return None
     return float(_match(_RANGE, value, "RANGE? RANGE"))
+
+
+QUALITY_MAX: int = 100
+"""Quality of a ``MEAS?`` point is reported in percent, 0..100."""
+
+
+@dataclass(frozen=True)
+class PointMeasurement:
+    """The ``MEAS?`` payload: the feature point the head found, in the SENSOR frame (mm;
+    origin at the stand-off point, z along the optical axis towards the head, x along the
+    laser line), and its detection quality in percent (0..100)."""
+
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    quality: int = QUALITY_MAX
+
+    @property
+    def point_mm(self) -> tuple[float, float, float]:
+        return (self.x_mm, self.y_mm, self.z_mm)
+
+    def fields(self) -> list[tuple[str, str]]:
+        """The reply fields; ValueError for a value the protocol cannot carry."""
+        if isinstance(self.quality, bool) or not isinstance(self.quality, int) or not (
+            0 <= self.quality <= QUALITY_MAX
+        ):
+            raise ValueError(f"quality must be an integer 0..{QUALITY_MAX}, got {self.quality!r}")
+        return [
+            ("X", format_coordinate(self.x_mm)),
+            ("Y", format_coordinate(self.y_mm)),
+            ("Z", format_coordinate(self.z_mm)),
+            ("Q", str(self.quality)),
+        ]
+
+
+def format_coordinate(value_mm: float) -> str:
+    """A ``MEAS?`` coordinate: sign, integer part without leading zeros, exactly 4 decimals
+    (``+0.0000`` for zero, also for -0.0). ValueError outside -9999.9999..+9999.9999 mm."""
+    text = f"{value_mm:+.4f}"
+    if text == "-0.0000":
+        text = "+0.0000"
+    if not _COORD.fullmatch(text):
+        raise ValueError(f"coordinate {value_mm!r} mm cannot be encoded (|value| < 10000 mm)")
+    return text
+
+
+def decode_point(reply: Reply) -> PointMeasurement:
+    """The feature point (sensor frame, mm) and quality from the reply to ``MEAS?``."""
+    f = _require(reply, "MEAS?", ("X", "Y", "Z", "Q"))
+    coords = []
+    for k in ("X", "Y", "Z"):
+        text = _match(_COORD, f[k], f"MEAS? {k}")
+        if text == "-0.0000":
+            raise ProtocolError(f"MEAS? {k}: negative zero is not the canonical form (+0.0000)")
+        coords.append(float(text))
+    x, y, z = coords
+    quality = _uint(f["Q"], "MEAS? Q", QUALITY_MAX + 1)
+    return PointMeasurement(x, y, z, quality)
 
 
 def decode_identity(reply: Reply) -> HeadIdentity:

@@ -13,6 +13,9 @@ Three layers, all documented register by register in ``docs/plc-register-map.md`
   (reported as :attr:`LinkState.RECONNECTING`). Nothing is ever re-sent after a reconnect: a
   request that failed raised, and only the heartbeat is written by the link itself. The same
   task writes the host heartbeat and watches the peer's heartbeat (``HeartbeatLost``).
+Timeouts use ``asyncio.timeout`` rather than ``asyncio.wait_for``: on Python 3.11 the latter
+can lose a cancellation that races with the awaited future, and leak a lock it acquired.
+
 * **Handshake** (:class:`HandshakeDriver`): command word with a toggle bit, echo acknowledge,
   result and reason words, polling for completion. The gantry and SCARA drivers build on it.
 """
@@ -457,7 +460,8 @@ class ModbusLink:
             self._backoff = 0.0
             self._wake.set()
             try:
-                await asyncio.wait_for(self._up.wait(), timeout)
+                async with asyncio.timeout(timeout):
+                    await self._up.wait()
             except TimeoutError:
                 raise self._down() from None
             return
@@ -504,7 +508,8 @@ class ModbusLink:
             trace_connect=on_connect,
         )
         try:
-            ok = await asyncio.wait_for(client.connect(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                ok = await client.connect()
         except TimeoutError:
             ok = False
         if not ok:
@@ -586,9 +591,7 @@ class ModbusLink:
             task.cancel()
             raise
         if task not in done:
-            task.cancel()
-            with contextlib.suppress(BaseException):
-                await task
+            await _cancel_and_wait(task)
             if drop.done():
                 cause = drop.result()
                 raise type(cause)(f"{name}: {what} abandoned: {cause}")
@@ -615,7 +618,8 @@ class ModbusLink:
             raise self._down()
         deadline = time.monotonic() + timeout_s
         try:
-            await asyncio.wait_for(self._io_lock.acquire(), max(timeout_s, 0.0))
+            async with asyncio.timeout(max(timeout_s, 0.0)):
+                await self._io_lock.acquire()
         except TimeoutError:
             raise CommandTimeout(
                 f"{self.config.name}: {what}: link busy for {timeout_s:.3g} s"
@@ -710,8 +714,17 @@ class ModbusLink:
         """Sleep, or return early when woken (link dropped, connect() asked for a retry)."""
         if seconds > 0 and not self._wake.is_set():
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), seconds)
+                async with asyncio.timeout(seconds):
+                    await self._wake.wait()
         self._wake.clear()
+
+
+async def _cancel_and_wait(task: asyncio.Future[ModbusPDU]) -> None:
+    """Cancel ``task`` and wait for it to end, without swallowing our own cancellation."""
+    task.cancel()
+    await asyncio.wait((task,))
+    if not task.cancelled():
+        task.exception()  # retrieved, so that asyncio does not log it
 
 
 def _read(address: int, count: int, device_id: int) -> _Op:
@@ -894,6 +907,14 @@ class HandshakeDriver(ABC, Generic[S]):
         # STOP goes out even when the heartbeat watchdog has expired.
         checked = code != Command.STOP
         status = await self._read(deadline, heartbeat=checked)
+        if code in (Command.HOME, Command.MOVE_ABS, Command.MOVE_POSE):
+            # Axes braking after an alarm or STOP (BUSY, but no command running): wait for
+            # standstill rather than refuse; a running command is refused by the precheck.
+            while (self._header(status).has(StatusBit.BUSY)
+                   and self._header(status).cmd_result != CommandResult.BUSY
+                   and not deadline.expired()):
+                await asyncio.sleep(self.poll_period_s)
+                status = await self._read(deadline, heartbeat=checked)
         if precheck is not None:
             precheck(status)
         echo = self._header(status).cmd_echo
@@ -951,7 +972,8 @@ class HandshakeDriver(ABC, Generic[S]):
 
     async def _locked(self, deadline: Deadline) -> None:
         try:
-            await asyncio.wait_for(self._lock.acquire(), deadline.remaining())
+            async with asyncio.timeout(max(deadline.remaining(), 0.0)):
+                await self._lock.acquire()
         except TimeoutError:
             raise CommandTimeout(f"{self.device}: another command still running") from None
 

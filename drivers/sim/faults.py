@@ -79,6 +79,11 @@ class FaultInjector:
         with self._lock:
             self._listeners.append(listener)
 
+    def unsubscribe(self, listener: Callable[[frozenset[str]], None]) -> None:
+        """Remove a listener added by :meth:`subscribe` (no error if it is not registered)."""
+        with self._lock:
+            self._listeners = [cb for cb in self._listeners if cb is not listener]
+
     def _notify(self, snap: frozenset[str]) -> None:
         with self._lock:
             listeners = list(self._listeners)

@@ -20,8 +20,15 @@ Beyond the fault contract, :meth:`SimLaserHead.lose_next_replies` and
 host must tell apart: a command performed whose reply was lost, and a command that never
 arrived; :meth:`SimLaserHead.delay_next_reply` makes a reply arrive late and
 :meth:`SimLaserHead.split_next_reply` sends one with a pause inside. The head's
-physical inputs (temperature, interlock, hardware fault, the range seen by the sensor) are
-settable to exercise its error codes.
+physical inputs (temperature, interlock, hardware fault, the range seen by the sensor, the
+feature point it detects) are settable to exercise its error codes.
+
+``MEAS?`` (feature point in the sensor frame) takes its answer from the ``measure`` callback,
+called from the head's thread after the exposure: it returns the point (mm, sensor frame), a
+:class:`~drivers.laser_protocol.PointMeasurement` (with a quality), or None when the head sees
+no feature. The head itself refuses a point outside its measuring range
+(``measuring_range_mm``, a half-width per sensor axis) with error 11, as the real head's
+detector only reports features inside its field of view and depth of field.
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ from drivers.laser_protocol import (
     PROTOCOL_VERSION,
     ErrorCode,
     HeadIdentity,
+    PointMeasurement,
     Rejected,
     RejectReason,
     Request,
@@ -68,7 +76,14 @@ OVERTEMP_CLEAR_C: float = 55.0
 """OVERTEMP clears when the temperature has fallen to this value (hysteresis)."""
 
 _EXP_ARG = re.compile(r"[0-9]{1,6}")
-_KNOWN_VERBS = ("LASER", "EXP", "EXP?", "TRIG", "STAT?", "ID?", "RANGE?")
+_KNOWN_VERBS = ("LASER", "EXP", "EXP?", "TRIG", "STAT?", "ID?", "RANGE?", "MEAS?")
+
+MEASURING_RANGE_MM: float = 15.0
+"""Half-width of the simulated head's measuring range about its stand-off point, per sensor
+axis (mm): a feature point is reported only when |x|, |y| and |z| are all within it."""
+
+MeasureCallback = Callable[[], tuple[float, float, float] | PointMeasurement | None]
+"""Supplies the feature point the head sees (sensor frame, mm), or None for none."""
 
 
 @dataclass(frozen=True)
@@ -112,11 +127,19 @@ class SimLaserHead:
         range_mm: Callable[[], float | None] | None = None,
         identity: HeadIdentity | None = None,
         garbage: GarbageProfile | None = None,
+        measure: MeasureCallback | None = None,
+        measuring_range_mm: float = MEASURING_RANGE_MM,
     ):
+        if not measuring_range_mm > 0:
+            raise ValueError(f"measuring_range_mm must be > 0 mm, got {measuring_range_mm!r}")
         self.faults = faults if faults is not None else FaultInjector()
         self._rng = random.Random(seed)
         self._link_path = Path(link_path) if link_path is not None else None
         self._range = range_mm if range_mm is not None else (lambda: 250.0)
+        self._measure: MeasureCallback = (
+            measure if measure is not None else (lambda: (0.0, 0.0, 0.0))
+        )
+        self.measuring_range_mm = float(measuring_range_mm)
         self.identity = identity or HeadIdentity("LTH-200", "SIM0001", "1.0.0", PROTOCOL_VERSION)
         self.garbage = garbage or GarbageProfile()
         self._lock = threading.Lock()
@@ -422,6 +445,8 @@ class SimLaserHead:
             return encode_error(seq, ErrorCode.UNKNOWN_COMMAND, "UNKNOWN COMMAND"), False
         if verb == "TRIG" and not args:
             return self._trigger(seq)
+        if verb == "MEAS?" and not args:
+            return self._measure_point(seq)
         with self._lock:
             fault = self._fault_code()
             if verb == "LASER" and args in (("ON",), ("OFF",)):
@@ -469,6 +494,26 @@ class SimLaserHead:
             self._counter = (self._counter + 1) % COUNTER_MODULUS
             self._last_action = seq
             return encode_ok(seq, [("CNT", str(self._counter))]), True
+
+    def _measure_point(self, seq: int) -> tuple[bytes, bool]:
+        with self._lock:
+            fault = self._fault_code()
+            if fault:
+                return encode_error(seq, fault, ErrorCode(fault).name), False
+            if not self._laser_on:
+                return encode_error(seq, ErrorCode.LASER_OFF, "LASER OFF"), False
+            exposure_s = self._exposure_us * 1e-6
+        # One acquisition, as for TRIG (the reply after the exposure), but not counted: MEAS?
+        # is a query and changes nothing in the head. The callback runs outside the lock: it
+        # may consult other simulated devices.
+        self._stop.wait(exposure_s)
+        found = self._measure()
+        if found is None:
+            return encode_error(seq, ErrorCode.NO_FEATURE, "NO FEATURE IN RANGE"), False
+        point = found if isinstance(found, PointMeasurement) else PointMeasurement(*found)
+        if max(abs(point.x_mm), abs(point.y_mm), abs(point.z_mm)) > self.measuring_range_mm:
+            return encode_error(seq, ErrorCode.NO_FEATURE, "NO FEATURE IN RANGE"), False
+        return encode_ok(seq, point.fields()), True
 
     # -- the line ----------------------------------------------------------------------------
 

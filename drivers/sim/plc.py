@@ -466,6 +466,9 @@ class SimMotionController(SimModbusServer):
         now = time.monotonic()
         self._plan = MotionPlan.hold(np.asarray(initial_position, dtype=float),
                                      self.clock.sim_from_wall(now))
+        self._memo_plan: MotionPlan | None = None
+        self._memo_now = -1.0
+        self._memo: tuple[float, FloatArray, FloatArray] = (0.0, np.zeros(4), np.zeros(4))
         self._homed = False
         self._in_position = False
         self._job: Job | None = None
@@ -517,8 +520,12 @@ class SimMotionController(SimModbusServer):
     # -- state helpers -------------------------------------------------------------------
 
     def _state(self, now: float) -> tuple[float, FloatArray, FloatArray]:
+        # A request's scan and its status image evaluate the same instant: compute it once.
+        if self._memo_plan is self._plan and self._memo_now == now:
+            return self._memo
         t = self.clock.sim_from_wall(now)
         p, v = self._plan.state(t)
+        self._memo_plan, self._memo_now, self._memo = self._plan, now, (t, p, v)
         return t, p, v
 
     def _moving(self, t: float) -> bool:

@@ -317,10 +317,13 @@ async def test_raw_handshake_as_documented(plc: SimPlc) -> None:
         await client.write_register(100, 4711, device_id=1)  # host heartbeat
         s0 = await status()
         echo = s0.header.cmd_echo  # type: ignore[attr-defined]
-        same = command_word(Command.NOP, bool(echo & TOGGLE_BIT))
+        # A different command with the same toggle as the echo is not a new command.
+        same = command_word(Command.HOME, bool(echo & TOGGLE_BIT))
+        assert same != echo
         regs = CommandParams().registers(same)
         await client.write_registers(COMMAND_ADDRESS, regs, device_id=1)
-        assert plc.command_log == []  # same toggle as the echo: no new command
+        assert plc.command_log == []
+        assert (await status()).header.cmd_echo == echo  # type: ignore[attr-defined]
         word = command_word(Command.HOME, not bool(echo & TOGGLE_BIT))
         await client.write_registers(COMMAND_ADDRESS, CommandParams().registers(word),
                                      device_id=1)
@@ -477,11 +480,12 @@ async def test_heartbeat_stop(homed: ModbusGantry, plc: SimPlc, faults: FaultInj
 async def test_skew_beyond_driver_limit(faults: FaultInjector) -> None:
     async with sim_plc(faults) as plc:
         assert isinstance(plc, SimPlc)
-        g = ModbusGantry(plc.host, plc.port, max_skew_mm=0.1, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(plc.host, plc.port, max_skew_mm=0.15, **FAST)  # type: ignore[arg-type]
         await g.connect(1.0)
         try:
             await g.home(3.0)
-            await g.move_to(500.0, 0.0, 0.0)  # the lag skew at full speed stays below 0.1
+            # At full speed (1000 mm/s) the lag skew is 0.002 + 1e-4 * 1000 = 0.102 < 0.15.
+            await g.move_to(500.0, 0.0, 0.0)
             plc.set_skew(0.3)
             with pytest.raises(SkewFault, match="skew") as exc:
                 await g.move_to(1000.0, 0.0, 0.0)

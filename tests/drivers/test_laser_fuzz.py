@@ -20,12 +20,14 @@ from drivers.laser_protocol import (
     EXPOSURE_MIN_US,
     MAX_FRAME_LEN,
     Command,
+    PointMeasurement,
     Rejected,
     Reply,
     ReplyParser,
     Request,
     RequestParser,
     StatusReport,
+    decode_point,
     decode_status,
     encode_error,
     encode_ok,
@@ -248,3 +250,36 @@ def test_every_status_round_trips(report: StatusReport, seq: int) -> None:
     (reply,) = ReplyParser().feed(frame)
     assert isinstance(reply, Reply) and reply.seq == seq
     assert decode_status(reply) == report
+
+
+_COORDS = st.floats(-9999.99994, 9999.99994, allow_nan=False)
+_COORD_TEXT = st.from_regex(r"[+-](?:0|[1-9][0-9]{0,4})\.[0-9]{3,5}|[+-]?[0-9]{1,3}\.[0-9]{4}",
+                            fullmatch=True)
+
+
+@FUZZ
+@given(_COORDS, _COORDS, _COORDS, st.integers(0, 100), st.integers(0, 255))
+def test_every_point_round_trips_to_its_four_decimals(
+    x: float, y: float, z: float, quality: int, seq: int
+) -> None:
+    sent = PointMeasurement(x, y, z, quality)
+    (reply,) = ReplyParser().feed(encode_ok(seq, sent.fields()))
+    assert isinstance(reply, Reply) and reply.seq == seq
+    got = decode_point(reply)
+    for a, b in zip(got.point_mm, sent.point_mm, strict=True):
+        assert abs(a - b) <= 0.5e-4 + 1e-9
+    assert got.quality == quality
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.sampled_from("XYZQ"), _COORD_TEXT | SAFE_TEXT), max_size=5))
+def test_point_decoding_is_all_or_nothing(fields: list[tuple[str, str]]) -> None:
+    unique = list(dict(fields).items())
+    (reply,) = ReplyParser().feed(encode_ok(0x12, unique))
+    assert isinstance(reply, Reply)
+    try:
+        point = decode_point(reply)
+    except ProtocolError:
+        return
+    # Accepted: all four fields present, each exactly the canonical text of its value.
+    assert dict(point.fields()) == dict(unique)

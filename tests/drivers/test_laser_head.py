@@ -28,6 +28,7 @@ from drivers.errors import (
 from drivers.laser_head import (
     LaserCommandTimeout,
     LaserProtocolError,
+    NoFeatureError,
     SerialLaserHead,
     SerialLaserSettings,
 )
@@ -35,6 +36,7 @@ from drivers.laser_protocol import (
     Command,
     ErrorCode,
     HeadIdentity,
+    PointMeasurement,
     Reply,
     ReplyParser,
     encode_frame,
@@ -530,3 +532,68 @@ async def test_stat_round_trip_latency_on_the_pty(laser: SerialLaserHead) -> Non
     print(f"\nSTAT? round trip on the pty: p50 {p50:.3f} ms, p99 {p99:.3f} ms")
     assert p50 < 5.0  # a pty round trip is ~0.15 ms; milliseconds would mean a stray wait
     assert laser.stats.query_retries == 0
+
+
+# -- MEAS?: the feature point in the sensor frame --------------------------------------------
+
+
+async def test_measure_point_returns_the_seen_point_to_four_decimals() -> None:
+    seen: list[tuple[float, float, float] | PointMeasurement | None] = [(0.27314, -0.04116, 14.9)]
+    with make_sim(measure=lambda: seen[0]) as head:
+        drv = SerialLaserHead(settings_for(head.port_path))
+        await drv.connect()
+        await drv.laser(True)
+        counter, last = head.frame_counter, head.last_action_seq
+        assert await drv.measure_point() == (0.2731, -0.0412, 14.9)
+        seen[0] = PointMeasurement(-3.0, 2.5, -0.00001, 42)
+        m = await drv.measurement()
+        assert (m.point_mm, m.quality) == ((-3.0, 2.5, 0.0), 42)
+        # a query: neither counted as an acquisition nor an action
+        assert (head.frame_counter, head.last_action_seq) == (counter, last)
+        assert [r.text for r in head.history() if r.is_query][-2:] == ["MEAS?", "MEAS?"]
+        await drv.close()
+
+
+async def test_no_feature_in_range_is_its_own_error() -> None:
+    seen: list[tuple[float, float, float] | None] = [None]
+    with make_sim(measure=lambda: seen[0], measuring_range_mm=15.0) as head:
+        drv = SerialLaserHead(settings_for(head.port_path))
+        await drv.connect()
+        with pytest.raises(DeviceFault) as off:
+            await drv.measure_point()  # laser off: not "no feature"
+        assert off.value.code == ErrorCode.LASER_OFF and not isinstance(off.value, NoFeatureError)
+        await drv.laser(True)
+        for value in (None, (0.0, 0.0, 15.001), (-15.2, 0.0, 0.0), (0.0, 16.0, 0.0)):
+            seen[0] = value
+            before = drv.stats.requests
+            with pytest.raises(NoFeatureError) as exc:
+                await drv.measure_point()
+            assert exc.value.code == ErrorCode.NO_FEATURE
+            assert drv.stats.requests == before + 1  # a refusal is an answer: not retried
+        seen[0] = (15.0, -15.0, 15.0)  # the edge of the range is inside
+        assert await drv.measure_point() == (15.0, -15.0, 15.0)
+        head.interlock_closed = False
+        with pytest.raises(DeviceFault) as exc2:
+            await drv.measure_point()
+        assert exc2.value.code == ErrorCode.INTERLOCK
+        await drv.close()
+
+
+async def test_measure_waits_for_the_exposure_without_retrying(
+    sim: SimLaserHead, laser: SerialLaserHead
+) -> None:
+    await laser.set_exposure(100_000)  # 100 ms: longer than the bare reply timeout
+    assert laser.settings.effective_reply_timeout_s < 0.1
+    await laser.laser(True)
+    t0 = time.monotonic()
+    assert await laser.measure_point() == (0.0, 0.0, 0.0)  # the sim's default: a feature at 0
+    assert time.monotonic() - t0 >= 0.1
+    assert laser.stats.query_retries == 0
+
+
+async def test_measure_is_retried_after_a_lost_reply(sim: SimLaserHead, laser: SerialLaserHead) -> None:
+    await laser.laser(True)
+    sim.lose_next_replies(1)
+    assert await laser.measure_point() == (0.0, 0.0, 0.0)
+    assert laser.stats.query_retries == 1
+    assert [r.delivered for r in sim.history() if r.text == "MEAS?"] == [False, True]

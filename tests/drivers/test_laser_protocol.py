@@ -18,6 +18,7 @@ from drivers.laser_protocol import (
     ErrorCode,
     FrameScanner,
     HeadIdentity,
+    PointMeasurement,
     RawFrame,
     Rejected,
     RejectReason,
@@ -30,6 +31,7 @@ from drivers.laser_protocol import (
     decode_exposure,
     decode_identity,
     decode_laser,
+    decode_point,
     decode_range,
     decode_status,
     decode_trigger,
@@ -37,6 +39,7 @@ from drivers.laser_protocol import (
     encode_frame,
     encode_ok,
     encode_request,
+    format_coordinate,
     format_range,
 )
 
@@ -287,3 +290,53 @@ def test_encoders_refuse_what_cannot_be_framed() -> None:
         format_range(10_000.0)
     with pytest.raises(ValueError, match="start"):
         FrameScanner(b"#")
+
+
+# -- MEAS? (feature point in the sensor frame) -----------------------------------------------
+
+
+def test_point_measurement_round_trips_to_four_decimals() -> None:
+    assert Command.query_point().is_query and Command.query_point().text == "MEAS?"
+    cases = [
+        (PointMeasurement(0.27314, -0.04116, -1.08529, 100), (0.2731, -0.0412, -1.0853)),
+        (PointMeasurement(-14.99996, 15.0, 0.0, 0), (-15.0, 15.0, 0.0)),
+        (PointMeasurement(-0.00004, 9999.9999, -9999.9999, 57), (0.0, 9999.9999, -9999.9999)),
+    ]
+    for sent, expected in cases:
+        frame = encode_ok(0x3C, sent.fields())
+        assert len(frame) <= MAX_FRAME_LEN
+        (reply,) = ReplyParser().feed(frame)
+        assert isinstance(reply, Reply)
+        got = decode_point(reply)
+        assert got.point_mm == expected and got.quality == sent.quality
+    # a tiny negative value rounds to zero and is sent as +0.0000, the one canonical zero
+    assert format_coordinate(-0.00004) == "+0.0000" == format_coordinate(-0.0)
+    assert format_coordinate(12.04) == "+12.0400"
+
+
+@pytest.mark.parametrize(
+    ("key", "bad"),
+    [("X", "0.1234"), ("X", "+01.0000"), ("Y", "+1.000"), ("Y", "+1.00000"), ("Z", "-0.0000"),
+     ("Z", "+1e-3"), ("Z", "+10000.0000"), ("Q", "101"), ("Q", "050"), ("Q", "-1")],
+)
+def test_decode_point_refuses_non_canonical_values(key: str, bad: str) -> None:
+    good = PointMeasurement(1.0, -2.0, 3.0, 90).fields()
+    fields = [(k, bad if k == key else v) for k, v in good]
+    (reply,) = ReplyParser().feed(encode_ok(4, fields))
+    assert isinstance(reply, Reply)
+    with pytest.raises(ProtocolError, match=key):
+        decode_point(reply)
+    for k in range(len(good)):
+        (reply,) = ReplyParser().feed(encode_ok(4, good[:k] + good[k + 1 :]))
+        assert isinstance(reply, Reply)
+        with pytest.raises(ProtocolError, match="lacks"):
+            decode_point(reply)
+
+
+def test_point_encoding_refuses_what_the_protocol_cannot_carry() -> None:
+    for bad in (10_000.0, -10_000.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="coordinate"):
+            format_coordinate(bad)
+    for quality in (-1, 101, True, 50.0):
+        with pytest.raises(ValueError, match="quality"):
+            PointMeasurement(0.0, 0.0, 0.0, quality).fields()  # type: ignore[arg-type]

@@ -216,7 +216,8 @@ def test_doc_lists_every_code(doc: str) -> None:
     for value in (GANTRY_MAP_ID, SCARA_MAP_ID):
         assert f"0x{value:04X}" in doc
     for address in (HOST_HEARTBEAT_ADDRESS, CMD_WORD_ADDRESS, STATUS_COUNT - 1):
-        assert re.search(rf"\|\s*{address}\b", doc), f"address {address}"
+        # as a table cell, alone or closing a range ("22-23", "19..23")
+        assert re.search(rf"\|\s*(\d+(-|\.\.))?{address}\s*\|", doc), f"address {address}"
 
 
 def test_doc_word_order_example_matches_the_codec(doc: str) -> None:

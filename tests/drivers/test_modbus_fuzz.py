@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import struct
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.errors import DriverError, ProtocolError
+from drivers.errors import CommandTimeout, DriverError, ProtocolError
 from drivers.gantry import (
     GANTRY_ALARMS,
     GANTRY_MAP_ID,
@@ -283,7 +284,7 @@ def replies(draw: st.DrawFn) -> Reply:
                  words=tuple(words))
 
 
-@settings(max_examples=40, deadline=None,
+@settings(max_examples=30, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(reply=replies())
 async def test_malformed_replies_on_the_wire(reply: Reply) -> None:
@@ -292,18 +293,34 @@ async def test_malformed_replies_on_the_wire(reply: Reply) -> None:
                      CommandResult.NONE, Reason.NONE, 0), 0, 0, 0, 0, 0, 0)))
     fake = FakePlc(encode_gantry_status(healthy))
     port = await fake.start()
-    g = ModbusGantry("127.0.0.1", port, request_timeout_s=0.05, connect_timeout_s=0.2,
+    # 150 ms: short enough to keep the test fast, long enough for a loaded 2-core machine.
+    g = ModbusGantry("127.0.0.1", port, request_timeout_s=0.15, connect_timeout_s=0.5,
                      heartbeat_period_s=0.5, watchdog_s=5.0)
     try:
         await g.connect(1.0)
         fake.reply = reply
         try:
-            status = await asyncio.wait_for(g.status(timeout_s=0.5), 1.0)
-        except DriverError:
+            valid: GantryFrame | None = decode_gantry_status(list(reply.words))
+        except ProtocolError:
+            valid = None
+        t0 = time.monotonic()
+        try:
+            status = await g.status(timeout_s=0.5)
+        except DriverError as exc:
+            assert time.monotonic() - t0 < 0.5 + 0.1, "a malformed reply must not hang"
+            assert not (reply.kind == "words" and valid), f"a valid reply was refused: {exc}"
+            if reply.kind in ("exception", "short", "words"):
+                assert isinstance(exc, ProtocolError), exc
+            elif reply.kind in ("truncated", "wrong_tid", "wrong_unit"):
+                # Nothing usable arrived: the peer is silent as far as the driver can tell.
+                assert isinstance(exc, CommandTimeout), exc
+            else:
+                assert reply.kind == "garbage"
+                assert isinstance(exc, (CommandTimeout, ProtocolError)), exc
             return
         # Accepted: the registers on the wire were a valid block and say exactly this.
-        assert reply.kind == "words"
-        assert status == decode_gantry_status(list(reply.words)).to_status()
+        assert reply.kind == "words" and valid is not None
+        assert status == valid.to_status()
     finally:
         await g.close()
         await fake.stop()

@@ -1,0 +1,602 @@
+"""The simulated cell's hardware, wired together: one world, one fault set, every device.
+
+:class:`SimHardware` builds one :class:`~drivers.sim.world.World` and one
+:class:`~drivers.sim.faults.FaultInjector` and runs, on real transports,
+
+* the gantry PLC (:class:`~drivers.sim.plc.SimPlc`, Modbus TCP on a free localhost port),
+* the SCARA controller (:class:`~drivers.sim.scara.SimScara`, its own port and unit id),
+* the laser head (:class:`~drivers.sim.laser_head.SimLaserHead` on a pseudo-terminal),
+* the CCD camera (:class:`CellCamera`, in process),
+
+so that the *real* drivers measure parts against the world's truth. Docs:
+``docs/sim-hardware.md``.
+
+Physics of a measurement (cell frame, mm; nothing here uses the drivers' view of the devices):
+
+1. The PLC's *actual* axis positions (its motion state, :meth:`SimPlc.truth`; X is the mean of
+   X1 and X2) give the true tool point through the world's
+   :class:`~drivers.sim.gantry_truth.VirtualGantry`; the carriage is tilted with the true ram
+   direction and turned by R; the head's true mounting (:class:`SensorTruth.mount`, nominal:
+   identity) maps the sensor frame into it. That is the camera's
+   :meth:`StripeRenderer.sensor_pose`, so the camera and the head share one truth.
+2. The candidate features are the current load's true measured points: the flange points
+   P1..P4 always, and a lower-arm pose point P5.k (P6.k) only while the SCARA stands in its
+   taught pose "P5.k" ("P6.k"): that pose puts that arm at its pose angle k. Elsewhere (HOME,
+   the other arm's poses, moving) the arm point is not there to be seen.
+3. The head reports the nearest candidate inside its measuring range (a box of +-15 mm per
+   sensor axis about the stand-off point) in the sensor frame, plus the world's sensor noise
+   (Gaussian per axis, ``world.sensor_noise_mm``, own seeded stream). Fault ``no_stripe``: the
+   head sees no stripe, so no feature.
+
+Fixture teach-in: the cell's part program measures at the paper's Table 4 raw coordinates (a
+copy of those ten rows is kept here as :data:`PROGRAM_POSES_MM`, since ``drivers`` never
+imports ``cellctl``). The fixture is placed where that program was taught: the rigid placement
+that best maps the NOMINAL part's points onto the true cell points of those poses
+(``VirtualGantry.tool_point_mm``; scipy ``Rotation.align_vectors``). Each load then scatters
+about it by the world's load scatter.
+
+Threads: the Modbus servers run in the event loop that called :meth:`SimHardware.start` (or in
+a background thread: ``with SimHardware(...) as hw:``); the laser head serves from its own
+thread. The load, the truth and the fault set may be used from any thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
+
+from drivers.base import Frame, GantryPosition
+from drivers.gantry import GANTRY_DEVICE_ID, SoftLimits
+from drivers.scara import SCARA_DEVICE_ID
+from drivers.sim.camera import RenderSettings, SensorTruth, SimCamera
+from drivers.sim.faults import FaultInjector
+from drivers.sim.gantry_truth import FloatArray
+from drivers.sim.laser_head import MEASURING_RANGE_MM, SimLaserHead
+from drivers.sim.motion import SimClock
+from drivers.sim.plc import SimMotionController, SimPlc
+from drivers.sim.scara import SimScara
+from drivers.sim.world import (
+    FLANGE_IDS,
+    MEASURED_IDS,
+    POSE_IDS,
+    Item,
+    Load,
+    Placement,
+    VirtualPart,
+    World,
+    WorldError,
+)
+
+PROGRAM_POSES_MM: dict[str, tuple[float, float, float]] = {
+    # Copy of cellctl/data/paper/table4_raw.csv (the paper's Table 4, raw cell coordinates, mm;
+    # rows P6.n with the corrected signs, see that directory's README). drivers never imports
+    # cellctl, so the rows live here too; tests check that the two agree.
+    "P1": (1187.967, 386.976, 393.078),
+    "P2": (1187.764, 1022.802, 392.898),
+    "P3": (127.962, 1199.003, 297.049),
+    "P4": (128.307, 211.218, 296.976),
+    "P5.1": (734.206, 1428.692, 468.118),
+    "P5.2": (734.206, 1424.851, 419.311),
+    "P5.3": (734.206, 1424.851, 516.926),
+    "P6.1": (734.392, -20.1416, 468.307),
+    "P6.2": (734.392, -16.300, 419.499),
+    "P6.3": (734.392, -16.300, 517.114),
+}
+"""The cell program's measurement poses: gantry X, Y, Z (mm, R = 0) per measured id."""
+
+CELL_SOFT_LIMITS = SoftLimits(
+    x_mm=(-100.0, 2500.0), y_mm=(-200.0, 2400.0), z_mm=(-100.0, 900.0), r_deg=(-180.0, 180.0)
+)
+"""Soft limits of the simulated cell's gantry (mm, deg): its working volume in the readings of
+the virtual world (z up), holding every program pose and the home position 0. The drivers'
+defaults describe another machine; pass these (``endpoints()["plc"]["soft_limits"]``)."""
+
+ARM_POSE_TOLERANCE: float = 0.01
+"""The SCARA is "in" a taught pose when every joint is within this of it (deg, J3 mm)."""
+
+LASER_BAUD: int = 115200
+"""The baud rate announced for the laser head's pty (a pty ignores it; the head's default)."""
+
+
+class SimHardwareError(RuntimeError):
+    """Misuse of the simulated hardware (not started, restarted after stop, bad argument)."""
+
+
+# ------------------------------------------------------------------------------ fixture
+
+
+@dataclass(frozen=True, eq=False)
+class FixtureFit:
+    """Where the fixture was installed: ``placement`` maps the part frame into the cell frame.
+    ``residuals_mm`` (per id: placed nominal point minus the taught pose's true cell point) and
+    ``rms_mm`` tell how well the nominal part fits the taught program."""
+
+    placement: Placement
+    residuals_mm: dict[str, FloatArray]
+    rms_mm: float
+
+
+def fit_fixture(world: World, poses_mm: Mapping[str, ArrayLike] = PROGRAM_POSES_MM) -> FixtureFit:
+    """The rigid placement of the nominal part whose points best match the true cell points
+    at which the sensor's stand-off point sits when the gantry reads ``poses_mm`` (least
+    squares over every id of :data:`MEASURED_IDS`)."""
+    missing = [k for k in MEASURED_IDS if k not in poses_mm]
+    if missing:
+        raise WorldError(f"program poses lack {', '.join(missing)}")
+    taught = world.gantry.tool_point_mm(np.array([poses_mm[k] for k in MEASURED_IDS], float))
+    nominal = VirtualPart().true_points_part_mm()
+    design = np.array([nominal[k] for k in MEASURED_IDS])
+    tc, dc = taught.mean(axis=0), design.mean(axis=0)
+    rotation, _ = Rotation.align_vectors(taught - tc, design - dc)
+    placement = Placement(rotation, tc - rotation.apply(dc))
+    res = placement.apply(design) - taught
+    rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+    return FixtureFit(placement, {k: res[i] for i, k in enumerate(MEASURED_IDS)}, rms)
+
+
+# ------------------------------------------------------------------------------ truth
+
+
+def _vec(v: ArrayLike) -> list[float]:
+    return [round(float(c), 6) for c in np.asarray(v, dtype=float)]
+
+
+@dataclass(frozen=True, eq=False)
+class LoadTruth:
+    """The truth of the current load. ``part_mm``: true points in the part frame (P1..P6 and
+    P5.1..P6.3); ``cell_mm``: the same in the cell frame; ``raw_mm``: the ideal raw readings
+    (noise-free axis readings of a nominally mounted sensor measuring each point) of
+    :data:`MEASURED_IDS`, i.e. what ``World.raw_measurements`` gives without noise."""
+
+    item: str
+    seed: int | None
+    placement: Placement
+    part_mm: dict[str, FloatArray]
+    cell_mm: dict[str, FloatArray]
+    raw_mm: dict[str, FloatArray]
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON values (mm, deg; 6 decimals)."""
+        return {
+            "item": self.item,
+            "seed": self.seed,
+            "placement": {
+                "rotation_xyz_deg": _vec(self.placement.rotation.as_euler("xyz", degrees=True)),
+                "translation_mm": _vec(self.placement.translation_mm),
+            },
+            "part_mm": {k: _vec(v) for k, v in self.part_mm.items()},
+            "cell_mm": {k: _vec(v) for k, v in self.cell_mm.items()},
+            "raw_mm": {k: _vec(v) for k, v in self.raw_mm.items()},
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class _Current:
+    load: Load
+    seed: int | None
+    cell_mm: dict[str, FloatArray]
+
+
+# ------------------------------------------------------------------------------ camera
+
+
+class CellCamera(SimCamera):
+    """A :class:`SimCamera` whose arm pose follows the simulated SCARA: before each grab it
+    asks ``arm_pose_source()`` for the pose number k of the SCARA pose it stands in (P5.k or
+    P6.k), and keeps the last one when the SCARA stands elsewhere (the camera renders both arms
+    at one pose number and has no "arms away" state)."""
+
+    def __init__(
+        self, world: World, *, arm_pose_source: Callable[[], int | None], load: Load,
+        sensor: SensorTruth, faults: FaultInjector, pose_source: Callable[[], GantryPosition],
+        width: int = 1280, height: int = 1024, bit_depth: int = 8, seed: int = 0,
+        settings: RenderSettings | None = None,
+    ) -> None:
+        super().__init__(
+            world, load=load, sensor=sensor, faults=faults, width=width, height=height,
+            bit_depth=bit_depth, seed=seed, settings=settings, pose_source=pose_source,
+        )
+        self._arm_pose_source = arm_pose_source
+
+    async def grab(
+        self, pose: GantryPosition | None = None, timeout_s: float | None = None
+    ) -> Frame:
+        k = self._arm_pose_source()
+        if k is not None:
+            self.set_arm_pose(k)
+        return await super().grab(pose, timeout_s)
+
+
+# ------------------------------------------------------------------------------ hardware
+
+
+class SimHardware:
+    """The simulated cell: PLC, SCARA, laser head and camera on one world (module docstring).
+
+    ``seed`` seeds the world (unless ``world`` is given) and this object's own streams (part
+    seeds, load scatter, sensor noise); ``time_scale`` makes motion run that many times faster
+    than real time; ``host`` is the address the Modbus servers listen on (ports: ``plc_port``,
+    ``scara_port``, 0 = free ports). ``sensor``: the head's true optics and mounting (default:
+    :meth:`SensorTruth.random` optics of the world's seed with a *nominal* mounting, so that
+    the raw readings reproduce ``World.raw_measurements``); ``measuring_range_mm``: half-width
+    of the head's range per sensor axis; ``program_poses_mm``: the taught program the fixture
+    is placed for. ``laser_link_path``: optional stable symlink to the head's pty.
+
+    Lifecycle: ``await start()`` / ``await stop()`` (or ``async with``) in the current event
+    loop, or ``start_in_thread()`` / ``stop_in_thread()`` (or ``with``) for synchronous callers.
+    One start and one stop per object.
+    """
+
+    def __init__(
+        self,
+        seed: int = 0,
+        time_scale: float = 1.0,
+        host: str = "127.0.0.1",
+        world: World | None = None,
+        *,
+        sensor: SensorTruth | None = None,
+        soft_limits: SoftLimits | None = None,
+        plc_port: int = 0,
+        scara_port: int = 0,
+        laser_link_path: str | None = None,
+        measuring_range_mm: float = MEASURING_RANGE_MM,
+        program_poses_mm: Mapping[str, ArrayLike] | None = None,
+        camera_width: int = 1280,
+        camera_height: int = 1024,
+    ) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise SimHardwareError(f"seed must be an integer >= 0, got {seed!r}")
+        _check_time_scale(time_scale)
+        self.seed = seed
+        self.world = world if world is not None else World(seed=seed)
+        self.faults = FaultInjector()
+        self.soft_limits = soft_limits or CELL_SOFT_LIMITS
+        poses = PROGRAM_POSES_MM if program_poses_mm is None else program_poses_mm
+        self.program_poses_mm: dict[str, tuple[float, float, float]] = {
+            k: (float(v[0]), float(v[1]), float(v[2]))
+            for k, v in ((k, np.asarray(v, dtype=float)) for k, v in poses.items())
+        }
+        for k, pose in self.program_poses_mm.items():
+            self.soft_limits.check((*pose, 0.0))  # a program the gantry cannot reach: LimitError
+        self.fixture = fit_fixture(self.world, self.program_poses_mm)
+        if sensor is None:
+            optics = SensorTruth.random(
+                np.random.default_rng([self.world.seed, 3]), camera_width, camera_height
+            )
+            sensor = dataclasses.replace(optics, mount=Placement.identity())
+        self.sensor = sensor
+        self._time_scale = float(time_scale)
+        self._lock = threading.Lock()
+        self._part_rng = np.random.default_rng([seed, 21])
+        self._load_rng = np.random.default_rng([seed, 22])
+        self._noise_rng = np.random.default_rng([seed, 23])
+        self._current = self._place(self.world.part, self.world.part.seed)
+        self.plc = SimPlc(
+            self.faults, time_scale=time_scale, soft_limits=self.soft_limits, host=host,
+            port=plc_port,
+        )
+        self.scara = SimScara(self.faults, time_scale=time_scale, host=host, port=scara_port)
+        self.laser = SimLaserHead(
+            self.faults, seed=seed, link_path=laser_link_path, range_mm=self._range_mm,
+            measure=self._sensor_point, measuring_range_mm=measuring_range_mm,
+        )
+        self.camera = CellCamera(
+            self.world, arm_pose_source=self._arm_pose_number, load=self._current.load,
+            sensor=self.sensor, faults=self.faults, pose_source=self.gantry_position,
+            width=camera_width, height=camera_height, seed=seed,
+        )
+        self._state = "new"
+        self._thread: threading.Thread | None = None
+        self._thread_loop: asyncio.AbstractEventLoop | None = None
+        self._thread_error: BaseException | None = None
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    @property
+    def running(self) -> bool:
+        return self._state == "running"
+
+    async def start(self) -> None:
+        """Start the PLC and SCARA servers in the running loop and the laser head's pty."""
+        if self._state == "running":
+            return
+        if self._state != "new":
+            raise SimHardwareError("SimHardware cannot be restarted after stop(); make a new one")
+        self._state = "starting"
+        try:
+            await self.plc.start()
+            await self.scara.start()
+            self.laser.start()
+        except BaseException:
+            await self._shutdown()
+            raise
+        self._state = "running"
+
+    async def stop(self) -> None:
+        """Stop every device (idempotent): the pty disappears, the TCP links drop."""
+        if self._state in ("new", "stopped"):
+            self._state = "stopped"
+            return
+        await self._shutdown()
+
+    async def _shutdown(self) -> None:
+        self._state = "stopped"
+        self.laser.stop()
+        with contextlib.suppress(Exception):
+            await self.scara.stop()
+        await self.plc.stop()
+        await self.camera.close()
+
+    async def __aenter__(self) -> SimHardware:
+        await self.start()
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.stop()
+
+    def start_in_thread(self, timeout_s: float = 10.0) -> SimHardware:
+        """Run the devices in a background thread with its own event loop (for synchronous
+        callers, or to keep the simulated servers off the caller's loop)."""
+        if self._thread is not None:
+            return self
+        ready = threading.Event()
+        self._thread = threading.Thread(
+            target=self._thread_main, args=(ready,), name="sim-hardware", daemon=True
+        )
+        self._thread.start()
+        if not ready.wait(timeout_s):
+            raise SimHardwareError(f"simulated hardware did not start within {timeout_s} s")
+        if self._thread_error is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+            raise SimHardwareError(
+                f"simulated hardware failed to start: {self._thread_error}"
+            ) from self._thread_error
+        return self
+
+    def stop_in_thread(self, timeout_s: float = 10.0) -> None:
+        """Stop the background thread started by :meth:`start_in_thread` (idempotent)."""
+        thread, loop = self._thread, self._thread_loop
+        if thread is None or loop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop already closed
+            loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout_s)
+        if thread.is_alive():
+            raise SimHardwareError(f"simulated hardware did not stop within {timeout_s} s")
+        self._thread = None
+
+    def __enter__(self) -> SimHardware:
+        return self.start_in_thread()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop_in_thread()
+
+    def _thread_main(self, ready: threading.Event) -> None:
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        self._thread_loop = loop
+        try:
+            try:
+                loop.run_until_complete(self.start())
+            except BaseException as exc:
+                self._thread_error = exc
+                return
+            finally:
+                ready.set()
+            loop.run_forever()
+            loop.run_until_complete(self.stop())
+        finally:
+            loop.close()
+
+    def endpoints(self) -> dict[str, Any]:
+        """Where the devices are: ``{"plc": {"host", "port", "unit", "soft_limits"},
+        "scara": {"host", "port", "unit"}, "laser": {"port": pty path, "baud"},
+        "camera": "in-process"}`` (soft limits as ``{"x_mm": [min, max], ...}``)."""
+        if self._state != "running":
+            raise SimHardwareError("endpoints are known only while the hardware is running")
+        lim = self.soft_limits
+        return {
+            "plc": {
+                "host": self.plc.host, "port": self.plc.port, "unit": GANTRY_DEVICE_ID,
+                "soft_limits": {"x_mm": list(lim.x_mm), "y_mm": list(lim.y_mm),
+                                "z_mm": list(lim.z_mm), "r_deg": list(lim.r_deg)},
+            },
+            "scara": {"host": self.scara.host, "port": self.scara.port, "unit": SCARA_DEVICE_ID},
+            "laser": {"port": self.laser.port_path, "baud": LASER_BAUD},
+            "camera": "in-process",
+        }
+
+    # -- time ----------------------------------------------------------------------------
+
+    @property
+    def time_scale(self) -> float:
+        return self._time_scale
+
+    def set_time_scale(self, time_scale: float) -> None:
+        """Make motion run ``time_scale`` times faster than real time from now on. Positions
+        stay continuous: each controller gets a clock that continues its simulated time."""
+        _check_time_scale(time_scale)
+        for ctl in (self.plc, self.scara):
+            _rescale_clock(ctl, float(time_scale))
+        self._time_scale = float(time_scale)
+
+    # -- loads ---------------------------------------------------------------------------
+
+    def _place(self, item: Item, seed: int | None) -> _Current:
+        nominal = self.fixture.placement
+        part_pts = np.array(list(item.true_points_part_mm().values()))
+        centroid = nominal.apply(part_pts.mean(axis=0))
+        w = self.world
+        placement = nominal.scattered(
+            self._load_rng, w.placement_sigma_mm, w.placement_sigma_deg, about_mm=centroid
+        )
+        load = Load(item, placement)
+        cell = w.true_points_cell_mm(load)
+        return _Current(load, seed, cell)
+
+    def _set_load(self, current: _Current) -> Load:
+        with self._lock:
+            self._current = current
+        self.camera.load = current.load
+        return current.load
+
+    @property
+    def load(self) -> Load:
+        """The item on the fixture now, with its actual placement."""
+        with self._lock:
+            return self._current.load
+
+    def load_part(
+        self, seed: int | None = None, deviations: Mapping[str, ArrayLike] | None = None
+    ) -> Load:
+        """Put a new part on the fixture, placed with the load scatter. ``seed`` draws its
+        deviations and arm geometry (``VirtualPart(seed)``); ``deviations`` sets them (mm,
+        part frame, P1..P6). Neither: a fresh seed from this hardware's own stream."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise SimHardwareError(f"part seed must be an integer >= 0, got {seed!r}")
+        if seed is None and deviations is None:
+            with self._lock:
+                seed = int(self._part_rng.integers(0, 2**31 - 1))
+        part = VirtualPart(seed, deviations_mm=deviations)
+        with self._lock:
+            current = self._place(part, seed)
+        return self._set_load(current)
+
+    def load_golden(self) -> Load:
+        """Put the world's golden sample on the fixture (with the load scatter)."""
+        with self._lock:
+            current = self._place(self.world.golden, None)
+        return self._set_load(current)
+
+    def truth(self) -> LoadTruth:
+        """The current load's true points and ideal (noise-free) raw readings."""
+        with self._lock:
+            cur = self._current
+        item = cur.load.item
+        cell = {k: v.copy() for k, v in cur.cell_mm.items()}
+        ids = [k for k in item.measured_ids if k in cell]
+        readings = self.world.gantry.readings_for_point_mm(np.array([cell[k] for k in ids]))
+        return LoadTruth(
+            item=item.name, seed=cur.seed, placement=cur.load.placement,
+            part_mm=item.true_points_part_mm(), cell_mm=cell,
+            raw_mm={k: readings[i] for i, k in enumerate(ids)},
+        )
+
+    # -- device state as the physics sees it --------------------------------------------
+
+    def gantry_position(self) -> GantryPosition:
+        """The gantry's actual axis positions now (the PLC's motion state, not a driver's)."""
+        return self.plc.truth()
+
+    def arm_pose(self) -> str | None:
+        """The lower-arm pose the SCARA stands in ("P5.1".."P6.3"), None elsewhere or moving."""
+        if self.scara.is_moving():
+            return None
+        joints = np.array(self.scara.truth())
+        for name in POSE_IDS:
+            taught = self.scara.poses.get(name)
+            if taught is not None and np.all(np.abs(joints - taught) <= ARM_POSE_TOLERANCE):
+                return name
+        return None
+
+    def _arm_pose_number(self) -> int | None:
+        pose = self.arm_pose()
+        return None if pose is None else int(pose.split(".")[1])
+
+    def feature_in_view(self) -> tuple[str, FloatArray] | None:
+        """The feature the head sees now, noise-free: (id, point in the sensor frame, mm), or
+        None when no candidate lies in the measuring range (or ``no_stripe`` is active)."""
+        if self.faults.active("no_stripe"):
+            return None
+        with self._lock:
+            cell = self._current.cell_mm
+        arm = self.arm_pose()
+        ids = [*FLANGE_IDS, *([arm] if arm is not None else [])]
+        ids = [k for k in ids if k in cell]
+        if not ids:
+            return None
+        rotation, origin = self.camera.renderer.sensor_pose(self.gantry_position())
+        points = rotation.inv().apply(np.array([cell[k] for k in ids]) - origin)
+        half = self.laser.measuring_range_mm
+        inside = np.all(np.abs(points) <= half, axis=1)
+        if not np.any(inside):
+            return None
+        dist = np.where(inside, np.linalg.norm(points, axis=1), np.inf)
+        i = int(np.argmin(dist))
+        return ids[i], points[i]
+
+    def _sensor_point(self) -> tuple[float, float, float] | None:
+        seen = self.feature_in_view()
+        if seen is None:
+            return None
+        with self._lock:
+            noise = self._noise_rng.normal(0.0, self.world.sensor_noise_mm, 3)
+        p = seen[1] + noise
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def _range_mm(self) -> float | None:
+        # RANGE? along the optical axis: from the emitter to the feature's height. The sim
+        # traces no surface between features, so without a feature in view there is no target.
+        seen = self.feature_in_view()
+        if seen is None:
+            return None
+        with self._lock:
+            noise = float(self._noise_rng.normal(0.0, self.world.sensor_noise_mm))
+        return float(self.sensor.laser_origin_mm[2] - seen[1][2] + noise)
+
+    def status(self) -> dict[str, Any]:
+        """A JSON-friendly snapshot: active faults, the load, true gantry and SCARA state,
+        the laser head's state and the time scale."""
+        g = self.gantry_position()
+        with self._lock:
+            cur = self._current
+        head = self.laser.status_report()
+        return {
+            "faults": sorted(self.faults.snapshot()),
+            "load": {"item": cur.load.item.name, "seed": cur.seed},
+            "gantry": {"x1_mm": round(g.x1_mm, 6), "x2_mm": round(g.x2_mm, 6),
+                       "y_mm": round(g.y_mm, 6), "z_mm": round(g.z_mm, 6),
+                       "r_deg": round(g.r_deg, 6), "moving": self.plc.is_moving()},
+            "scara": {"joints": [round(j, 6) for j in self.scara.truth()],
+                      "arm_pose": self.arm_pose(), "moving": self.scara.is_moving()},
+            "laser": {"laser_on": head.laser_on, "exposure_us": head.exposure_us,
+                      "error_code": head.error_code},
+            "time_scale": self._time_scale,
+            "running": self.running,
+        }
+
+
+def _check_time_scale(time_scale: float) -> None:
+    if isinstance(time_scale, bool) or not isinstance(time_scale, int | float) or not (
+        math.isfinite(time_scale) and time_scale > 0
+    ):
+        raise SimHardwareError(f"time_scale must be a finite number > 0, got {time_scale!r}")
+
+
+def _rescale_clock(ctl: SimMotionController, time_scale: float) -> None:
+    # SimClock maps wall time w to simulated time (w - origin) * scale. A new clock whose origin
+    # is chosen so that it shows the old clock's simulated time at this instant keeps every
+    # motion plan (planned in simulated time) continuous; only the speed of time changes.
+    wall_now = time.monotonic()
+    sim_now = ctl.clock.sim_from_wall(wall_now)
+    origin = wall_now - sim_now / time_scale
+    ctl.clock = SimClock(time_scale, wall=lambda: origin)
