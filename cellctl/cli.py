@@ -6,6 +6,8 @@ Commands (docs/cli.md has every option, output format and exit code):
 - ``cellctl calibrate GOLDEN_RAW.csv --reference REFERENCE.csv --out CAL.json``: calibrate the
   gantry model from golden-sample placements;
 - ``cellctl bench evaluate``: time the evaluation per fit method.
+- ``cellctl sim-hardware``: run the simulated cell hardware (PLC, SCARA, laser head) alone,
+  print its endpoints, take fault/load commands on stdin.
 
 Exit codes: 0 success (whatever the part decision), 2 bad input or usage (every
 :class:`~cellctl.errors.CellctlError`, one line on stderr), 1 internal error, 130 interrupted.
@@ -469,10 +471,159 @@ def _build_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         build(bench_sub)
 
 
+# --------------------------------------------------------------------------- sim-hardware
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _stdin_lines(loop: Any, queue: Any) -> None:
+    """Reader thread: stdin lines into ``queue`` (None at end of input). ``os.read`` on the
+    descriptor, not ``sys.stdin``: a daemon thread blocked inside the buffered reader's lock
+    can abort the interpreter's shutdown."""
+    buffer = b""
+    try:
+        while True:
+            try:
+                chunk = os.read(0, 4096)
+            except OSError:  # stdin closed or not readable: as end of input
+                chunk = b""
+            if not chunk:
+                break
+            buffer += chunk
+            *lines, buffer = buffer.split(b"\n")
+            for line in lines:
+                loop.call_soon_threadsafe(queue.put_nowait, line.decode("utf-8", "replace"))
+        if buffer:
+            loop.call_soon_threadsafe(queue.put_nowait, buffer.decode("utf-8", "replace"))
+        loop.call_soon_threadsafe(queue.put_nowait, None)
+    except RuntimeError:  # the event loop is gone: the command has ended
+        return
+
+
+def _reply(obj: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(obj, allow_nan=False, separators=(",", ":")) + "\n")
+    sys.stdout.flush()
+
+
+async def _serve_sim_hardware(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+    import threading
+
+    from drivers.sim.console import execute
+    from drivers.sim.hardware import SimHardware, SimHardwareError
+
+    try:
+        hw = SimHardware(seed=args.seed, time_scale=args.time_scale, host=args.host)
+    except SimHardwareError as exc:
+        raise UsageError(str(exc)) from exc
+    loop = asyncio.get_running_loop()
+    stopping = asyncio.Event()
+    received: list[str] = []
+
+    def on_signal(name: str) -> None:
+        received.append(name)
+        stopping.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_signal, sig.name)
+    try:
+        try:
+            await hw.start()
+        except OSError as exc:
+            raise UsageError(
+                f"cannot start the simulated hardware on host {args.host!r}: {exc}"
+            ) from exc
+        try:
+            endpoints = hw.endpoints()
+            _reply(endpoints)  # the first line on stdout: a machine reads it
+            print(
+                f"cellctl sim-hardware: seed {args.seed}, time scale {args.time_scale:g}, "
+                f"fixture fit to the program poses {hw.fixture.rms_mm:.3f} mm rms\n"
+                f"  gantry PLC  modbus tcp {endpoints['plc']['host']}:{endpoints['plc']['port']}"
+                f" unit {endpoints['plc']['unit']}\n"
+                f"  SCARA       modbus tcp {endpoints['scara']['host']}:"
+                f"{endpoints['scara']['port']} unit {endpoints['scara']['unit']}\n"
+                f"  laser head  {endpoints['laser']['port']} ({endpoints['laser']['baud']} 8N1)\n"
+                "  commands on stdin: fault NAME | clear [NAME] | part [SEED] | golden | truth"
+                " | status | time-scale F | help | quit; SIGINT/SIGTERM stop",
+                file=sys.stderr, flush=True,
+            )
+            queue: asyncio.Queue[str | None] = asyncio.Queue()
+            threading.Thread(
+                target=_stdin_lines, args=(loop, queue), name="stdin", daemon=True
+            ).start()
+            stop_wait = asyncio.ensure_future(stopping.wait())
+            reading = True
+            try:
+                while True:
+                    if not reading:
+                        await stop_wait
+                        break
+                    get = asyncio.ensure_future(queue.get())
+                    await asyncio.wait({get, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                    if not get.done():
+                        get.cancel()
+                        break
+                    line = get.result()
+                    if line is None:  # end of input: keep serving until a signal
+                        reading = False
+                        continue
+                    reply = execute(hw, line)
+                    if reply is not None:
+                        _reply(reply)
+                        if reply["ok"] and reply["command"] == "quit":
+                            break
+                    if stopping.is_set():
+                        break
+            finally:
+                stop_wait.cancel()
+        finally:
+            await hw.stop()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    how = f"on {received[0]}" if received else "on quit"
+    print(f"cellctl sim-hardware: stopped {how}", file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+def _cmd_sim_hardware(args: argparse.Namespace) -> int:
+    import asyncio
+
+    return asyncio.run(_serve_sim_hardware(args))
+
+
+def _build_sim_hardware(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sim-hardware", help="run the simulated cell hardware alone",
+        description="Start the simulated gantry PLC and SCARA (Modbus TCP servers) and the "
+                    "laser head (a pseudo-terminal) on one virtual world; print their endpoints "
+                    "as one JSON line on stdout, then read commands from stdin (one per line, "
+                    "one JSON reply line each). Runs until 'quit', SIGINT or SIGTERM; at the "
+                    "end of stdin it keeps running.",
+    )
+    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="N",
+                   help="seed of the virtual world and its streams (default 0)")
+    p.add_argument("--time-scale", type=_positive_float, default=1.0, metavar="F",
+                   help="motion runs F times faster than real time (default 1)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address the Modbus servers listen on (default 127.0.0.1)")
+    p.set_defaults(handler=_cmd_sim_hardware)
+
+
 # --------------------------------------------------------------------------- parser, main
 
 BENCH_COMMANDS: list[Builder] = [_build_bench_evaluate]
-COMMANDS: list[Builder] = [_build_evaluate, _build_calibrate, _build_bench]
+COMMANDS: list[Builder] = [_build_evaluate, _build_calibrate, _build_bench, _build_sim_hardware]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -134,8 +134,9 @@ class OpenCVCamera(ExecutorCamera):
     its unit differently, so the configured value is what frames report).
     """
 
-    def __init__(self, source: int | str, *, exposure_us: int = 0,
-                 api_preference: int = cv2.CAP_ANY) -> None:
+    def __init__(
+        self, source: int | str, *, exposure_us: int = 0, api_preference: int = cv2.CAP_ANY
+    ) -> None:
         super().__init__(exposure_us)
         self.source = source
         self.api_preference = api_preference
@@ -193,8 +194,7 @@ class FileSequenceCamera(ExecutorCamera):
     def _grab_blocking(self, pose: GantryPosition | None, timeout_s: float) -> tuple[Image, int]:
         if self._index >= len(self.files):
             if not self.loop:
-                raise ProtocolError(f"{self.name}: end of sequence after {len(self.files)} "
-                                    "frames")
+                raise ProtocolError(f"{self.name}: end of sequence after {len(self.files)} frames")
             self._index = 0
         path = self.files[self._index]
         self._index += 1
@@ -213,8 +213,9 @@ class GenICamCamera(ExecutorCamera):
     tested here without a producer and camera.
     """
 
-    def __init__(self, cti_file: str | Path, *, device: int | str = 0,
-                 exposure_us: int = 0) -> None:
+    def __init__(
+        self, cti_file: str | Path, *, device: int | str = 0, exposure_us: int = 0
+    ) -> None:
         super().__init__(exposure_us)
         self.cti_file = str(cti_file)
         self.device = device
@@ -228,7 +229,8 @@ class GenICamCamera(ExecutorCamera):
         except ImportError as exc:
             raise NotConnectedError(
                 f"{self.name}: the 'harvesters' package is not installed "
-                "(pip install 'cellctl[genicam]')") from exc
+                "(pip install 'cellctl[genicam]')"
+            ) from exc
         if not Path(self.cti_file).is_file():
             raise NotConnectedError(f"{self.name}: GenTL producer {self.cti_file!r} not found")
         h = Harvester()
@@ -236,7 +238,8 @@ class GenICamCamera(ExecutorCamera):
             h.add_file(self.cti_file)
             h.update()
             key: int | dict[str, str] = (
-                self.device if isinstance(self.device, int) else {"serial_number": self.device})
+                self.device if isinstance(self.device, int) else {"serial_number": self.device}
+            )
             ia = h.create(key)
             if self.exposure_us > 0:
                 ia.remote_device.node_map.ExposureTime.value = float(self.exposure_us)

@@ -1,16 +1,16 @@
 """The exception tree every driver raises.
 
-    DriverError
-    +-- NotConnectedError      no link (never connected, closed, or dropped and not yet back)
-    +-- CommandTimeout         the device did not answer or finish within the timeout
-    +-- ProtocolError          bytes arrived but do not make a valid reply (framing, checksum)
-    +-- DeviceFault            the device reports a fault of its own
-    |   +-- AxisAlarm          an axis alarm (with its alarm code)
-    |   +-- HeartbeatLost      the device's heartbeat stopped (watchdog)
-    |   +-- SkewFault          X1/X2 out of synchronism beyond the limit
-    +-- InterlockOpen          a safety interlock is open (door)
-    |   +-- EmergencyStop      e-stop pressed
-    +-- LimitError             a target outside the configured soft limits (refused before sending)
+DriverError
++-- NotConnectedError      no link (never connected, closed, or dropped and not yet back)
++-- CommandTimeout         the device did not answer or finish within the timeout
++-- ProtocolError          bytes arrived but do not make a valid reply (framing, checksum)
++-- DeviceFault            the device reports a fault of its own
+|   +-- AxisAlarm          an axis alarm (with its alarm code)
+|   +-- HeartbeatLost      the device's heartbeat stopped (watchdog)
+|   +-- SkewFault          X1/X2 out of synchronism beyond the limit
++-- InterlockOpen          a safety interlock is open (door)
+|   +-- EmergencyStop      e-stop pressed
++-- LimitError             a target outside the configured soft limits (refused before sending)
 """
 
 from __future__ import annotations

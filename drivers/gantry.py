@@ -56,10 +56,13 @@ AXES = ("X1", "X2", "Y", "Z", "R")
 
 GANTRY_ALARMS: dict[int, AlarmInfo] = {
     **{101 + i: AlarmInfo(101 + i, f"{a} drive fault", AxisAlarm) for i, a in enumerate(AXES)},
-    **{111 + i: AlarmInfo(111 + i, f"{a} following error (not in position)", AxisAlarm)
-       for i, a in enumerate(AXES)},
-    **{121 + i: AlarmInfo(121 + i, f"{a} hard limit switch", AxisAlarm)
-       for i, a in enumerate(AXES)},
+    **{
+        111 + i: AlarmInfo(111 + i, f"{a} following error (not in position)", AxisAlarm)
+        for i, a in enumerate(AXES)
+    },
+    **{
+        121 + i: AlarmInfo(121 + i, f"{a} hard limit switch", AxisAlarm) for i, a in enumerate(AXES)
+    },
     130: AlarmInfo(130, "X1/X2 skew beyond the PLC's limit", SkewFault),
     140: AlarmInfo(140, "homing failed (reference switch not found)", AxisAlarm),
     **COMMON_ALARMS,
@@ -109,9 +112,8 @@ def decode_gantry_status(words: Sequence[int]) -> GantryFrame:
     """Decode the 24-register status block; any inconsistency is a :class:`ProtocolError`."""
     what = "gantry status"
     w = check_words(words, STATUS_COUNT, what)
-    header = decode_header(w[:HEADER_COUNT], map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS,
-                           what=what)
-    x1, x2, y, z, r, skew = (decode_dint(w[i:i + 2]) for i in range(10, 22, 2))
+    header = decode_header(w[:HEADER_COUNT], map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS, what=what)
+    x1, x2, y, z, r, skew = (decode_dint(w[i : i + 2]) for i in range(10, 22, 2))
     if skew != x2 - x1:
         raise ProtocolError(f"{what}: SKEW {skew} counts but X2 - X1 = {x2 - x1} counts")
     check_reserved(w[22:], 22, what)
@@ -146,8 +148,9 @@ class SoftLimits:
 
     def check(self, target: Sequence[float]) -> None:
         """Raise LimitError naming the first axis whose target is outside its range."""
-        for name, value, (lo, hi) in zip(("x_mm", "y_mm", "z_mm", "r_deg"), target,
-                                         self.ranges(), strict=True):
+        for name, value, (lo, hi) in zip(
+            ("x_mm", "y_mm", "z_mm", "r_deg"), target, self.ranges(), strict=True
+        ):
             if not math.isfinite(value):
                 raise LimitError(f"gantry target {name}={value!r} is not a finite number")
             if not lo <= value <= hi:
@@ -193,17 +196,28 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
     ) -> None:
         if not 1 <= speed_pct <= 100:
             raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
-        for name, value in (("max_skew_mm", max_skew_mm), ("tolerance_mm", tolerance_mm),
-                            ("tolerance_deg", tolerance_deg)):
+        for name, value in (
+            ("max_skew_mm", max_skew_mm),
+            ("tolerance_mm", tolerance_mm),
+            ("tolerance_deg", tolerance_deg),
+        ):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        link = ModbusLink(LinkConfig(
-            host=host, port=port, device_id=device_id, name="gantry PLC",
-            request_timeout_s=request_timeout_s, connect_timeout_s=connect_timeout_s,
-            heartbeat_period_s=heartbeat_period_s, peer_watchdog_s=watchdog_s,
-            backoff_initial_s=backoff_initial_s, backoff_max_s=backoff_max_s,
-            identity=(GANTRY_MAP_ID, MAP_VERSION),
-        ))
+        link = ModbusLink(
+            LinkConfig(
+                host=host,
+                port=port,
+                device_id=device_id,
+                name="gantry PLC",
+                request_timeout_s=request_timeout_s,
+                connect_timeout_s=connect_timeout_s,
+                heartbeat_period_s=heartbeat_period_s,
+                peer_watchdog_s=watchdog_s,
+                backoff_initial_s=backoff_initial_s,
+                backoff_max_s=backoff_max_s,
+                identity=(GANTRY_MAP_ID, MAP_VERSION),
+            )
+        )
         super().__init__(link, poll_period_s=poll_period_s, ack_timeout_s=ack_timeout_s)
         self.soft_limits = soft_limits or SoftLimits()
         self.max_skew_mm = max_skew_mm
@@ -234,8 +248,10 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
             return False
         p = status.position
         errors = (p.x_mm - target[0], p.y_mm - target[1], p.z_mm - target[2])
-        return (all(abs(e) <= self.tolerance_mm for e in errors)
-                and abs(p.r_deg - target[3]) <= self.tolerance_deg)
+        return (
+            all(abs(e) <= self.tolerance_mm for e in errors)
+            and abs(p.r_deg - target[3]) <= self.tolerance_deg
+        )
 
     async def status(self, timeout_s: float | None = None) -> GantryStatus:
         """A fresh status read. Raises on a down link, bad data or a lost PLC heartbeat."""
@@ -255,18 +271,27 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         await self._locked(deadline)
         try:
             word, frame = await self._issue(
-                Command.HOME, CommandParams(speed_pct=self.speed_pct), deadline,
+                Command.HOME,
+                CommandParams(speed_pct=self.speed_pct),
+                deadline,
                 lambda s: self._check_can_move(s, "HOME", need_homed=False),
             )
             await self._wait(
-                word, frame, deadline, "HOME",
+                word,
+                frame,
+                deadline,
+                "HOME",
                 lambda s: s.header.has(StatusBit.HOMED) and not s.header.has(StatusBit.BUSY),
             )
         finally:
             self._lock.release()
 
     async def move_to(
-        self, x_mm: float, y_mm: float, z_mm: float, r_deg: float = 0.0,
+        self,
+        x_mm: float,
+        y_mm: float,
+        z_mm: float,
+        r_deg: float = 0.0,
         timeout_s: float | None = None,
     ) -> GantryPosition:
         """Move to an absolute target and return the actual position once in position.
@@ -279,18 +304,28 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         """
         target = (float(x_mm), float(y_mm), float(z_mm), float(r_deg))
         self.soft_limits.check(target)
-        counts = (to_counts(target[0], "x_mm"), to_counts(target[1], "y_mm"),
-                  to_counts(target[2], "z_mm"), to_counts(target[3], "r_deg"))
+        counts = (
+            to_counts(target[0], "x_mm"),
+            to_counts(target[1], "y_mm"),
+            to_counts(target[2], "z_mm"),
+            to_counts(target[3], "r_deg"),
+        )
         deadline = Deadline(timeout_s)
         await self._locked(deadline)
         try:
             word, frame = await self._issue(
-                Command.MOVE_ABS, CommandParams(counts, self.speed_pct), deadline,
+                Command.MOVE_ABS,
+                CommandParams(counts, self.speed_pct),
+                deadline,
                 lambda s: self._check_can_move(s, "MOVE_ABS", need_homed=True),
             )
             try:
                 frame = await self._wait(
-                    word, frame, deadline, "MOVE_ABS", lambda s: self._at(s, target),
+                    word,
+                    frame,
+                    deadline,
+                    "MOVE_ABS",
+                    lambda s: self._at(s, target),
                     self._check_skew,
                 )
             except CommandTimeout as exc:

@@ -320,8 +320,9 @@ def decode_header(
     if bits & StatusBit.READY:
         blockers = StatusBit.FAULT | StatusBit.ESTOP | StatusBit.BUSY
         if bits & blockers or not bits & StatusBit.DOOR_CLOSED or not bits & StatusBit.HOST_LINK_OK:
-            raise ProtocolError(f"{what}: READY with a fault, e-stop, open door, lost host "
-                                "link or a running motion")
+            raise ProtocolError(
+                f"{what}: READY with a fault, e-stop, open door, lost host link or a running motion"
+            )
     parse_command_word(w[5], f"{what}: CMD_ECHO")
     try:
         result = CommandResult(w[6])
@@ -336,15 +337,30 @@ def decode_header(
     if w[9] != 0:
         raise ProtocolError(f"{what}: reserved register 9 is {w[9]}, expected 0")
     return StatusHeader(
-        map_id=w[0], map_version=w[1], heartbeat=w[2], bits=bits, alarm_code=alarm,
-        cmd_echo=w[5], cmd_result=result, cmd_reason=reason, host_heartbeat_echo=w[8],
+        map_id=w[0],
+        map_version=w[1],
+        heartbeat=w[2],
+        bits=bits,
+        alarm_code=alarm,
+        cmd_echo=w[5],
+        cmd_result=result,
+        cmd_reason=reason,
+        host_heartbeat_echo=w[8],
     )
 
 
 def encode_header(h: StatusHeader) -> list[int]:
     return [
-        h.map_id, h.map_version, h.heartbeat, int(h.bits), h.alarm_code, h.cmd_echo,
-        int(h.cmd_result), int(h.cmd_reason), h.host_heartbeat_echo, 0,
+        h.map_id,
+        h.map_version,
+        h.heartbeat,
+        int(h.bits),
+        h.alarm_code,
+        h.cmd_echo,
+        int(h.cmd_result),
+        int(h.cmd_reason),
+        h.host_heartbeat_echo,
+        0,
     ]
 
 
@@ -388,8 +404,14 @@ class LinkConfig:
     peer_heartbeat_address: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("request_timeout_s", "connect_timeout_s", "heartbeat_period_s",
-                     "peer_watchdog_s", "backoff_initial_s", "backoff_max_s"):
+        for name in (
+            "request_timeout_s",
+            "connect_timeout_s",
+            "heartbeat_period_s",
+            "peer_watchdog_s",
+            "backoff_initial_s",
+            "backoff_max_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"LinkConfig.{name} must be a positive number, got {value!r}")
@@ -503,8 +525,12 @@ class ModbusLink:
                 drop.set_result(err)
 
         client = AsyncModbusTcpClient(
-            cfg.host, port=cfg.port, name=cfg.name,
-            timeout=min(cfg.request_timeout_s, timeout_s), retries=0, reconnect_delay=0,
+            cfg.host,
+            port=cfg.port,
+            name=cfg.name,
+            timeout=min(cfg.request_timeout_s, timeout_s),
+            retries=0,
+            reconnect_delay=0,
             trace_connect=on_connect,
         )
         try:
@@ -521,8 +547,11 @@ class ModbusLink:
         try:
             if cfg.identity:
                 words = await self._request(
-                    client, drop, _read(cfg.identity_address, len(cfg.identity), cfg.device_id),
-                    cfg.request_timeout_s, what="identity",
+                    client,
+                    drop,
+                    _read(cfg.identity_address, len(cfg.identity), cfg.device_id),
+                    cfg.request_timeout_s,
+                    what="identity",
                 )
                 got = tuple(words.registers)
                 if got != cfg.identity:
@@ -531,17 +560,26 @@ class ModbusLink:
                         f"expected {cfg.identity} (wrong device or register map)"
                     )
             hb = await self._request(
-                client, drop, _read(cfg.host_heartbeat_address, 1, cfg.device_id),
-                cfg.request_timeout_s, what="host heartbeat",
+                client,
+                drop,
+                _read(cfg.host_heartbeat_address, 1, cfg.device_id),
+                cfg.request_timeout_s,
+                what="host heartbeat",
             )
             self._host_hb = (check_words(hb.registers, 1, "host heartbeat")[0] + 1) & 0xFFFF
             await self._request(
-                client, drop, _write1(cfg.host_heartbeat_address, self._host_hb, cfg.device_id),
-                cfg.request_timeout_s, what="host heartbeat",
+                client,
+                drop,
+                _write1(cfg.host_heartbeat_address, self._host_hb, cfg.device_id),
+                cfg.request_timeout_s,
+                what="host heartbeat",
             )
             peer = await self._request(
-                client, drop, _read(cfg.peer_heartbeat_address, 1, cfg.device_id),
-                cfg.request_timeout_s, what="peer heartbeat",
+                client,
+                drop,
+                _read(cfg.peer_heartbeat_address, 1, cfg.device_id),
+                cfg.request_timeout_s,
+                what="peer heartbeat",
             )
         except BaseException:
             client.close()
@@ -576,8 +614,13 @@ class ModbusLink:
     # -- requests ------------------------------------------------------------------------
 
     async def _request(
-        self, client: AsyncModbusTcpClient, drop: asyncio.Future[DriverError], op: _Op,
-        timeout_s: float, *, what: str,
+        self,
+        client: AsyncModbusTcpClient,
+        drop: asyncio.Future[DriverError],
+        op: _Op,
+        timeout_s: float,
+        *,
+        what: str,
     ) -> ModbusPDU:
         name = self.config.name
         if timeout_s <= 0:
@@ -654,7 +697,8 @@ class ModbusLink:
         """Write holding registers in one request (FC16)."""
         regs = check_words(values, len(values), "write")
         await self._execute(
-            _write(address, regs, self.config.device_id), timeout_s,
+            _write(address, regs, self.config.device_id),
+            timeout_s,
             f"write {address}+{len(regs)}",
         )
 
@@ -686,11 +730,13 @@ class ModbusLink:
         with contextlib.suppress(DriverError):
             await self._execute(
                 _write1(cfg.host_heartbeat_address, self._host_hb, cfg.device_id),
-                cfg.request_timeout_s, "host heartbeat",
+                cfg.request_timeout_s,
+                "host heartbeat",
             )
             pdu = await self._execute(
                 _read(cfg.peer_heartbeat_address, 1, cfg.device_id),
-                cfg.request_timeout_s, "peer heartbeat",
+                cfg.request_timeout_s,
+                "peer heartbeat",
             )
             self.note_peer_heartbeat(check_words(pdu.registers, 1, "peer heartbeat")[0])
 
@@ -707,8 +753,9 @@ class ModbusLink:
             except DriverError as exc:
                 self._down_error = exc
                 self.reconnect_attempts += 1
-                self._backoff = min(max(self._backoff, cfg.backoff_initial_s) * 2,
-                                    cfg.backoff_max_s)
+                self._backoff = min(
+                    max(self._backoff, cfg.backoff_initial_s) * 2, cfg.backoff_max_s
+                )
 
     async def _sleep(self, seconds: float) -> None:
         """Sleep, or return early when woken (link dropped, connect() asked for a retry)."""
@@ -730,18 +777,21 @@ async def _cancel_and_wait(task: asyncio.Future[ModbusPDU]) -> None:
 def _read(address: int, count: int, device_id: int) -> _Op:
     def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
         return c.read_holding_registers(address, count=count, device_id=device_id)
+
     return op
 
 
 def _write(address: int, values: list[int], device_id: int) -> _Op:
     def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
         return c.write_registers(address, values, device_id=device_id)
+
     return op
 
 
 def _write1(address: int, value: int, device_id: int) -> _Op:
     def op(c: AsyncModbusTcpClient) -> Awaitable[ModbusPDU]:
         return c.write_register(address, value, device_id=device_id)
+
     return op
 
 
@@ -875,8 +925,13 @@ class HandshakeDriver(ABC, Generic[S]):
         h = self._header(status)
         reason = h.cmd_reason
         text = f"{self.device}: {verb} {h.cmd_result.name.lower()}: {REASON_TEXT[reason]}"
-        if reason in (Reason.FAULT_ACTIVE, Reason.ALARM, Reason.CAUSE_PERSISTS, Reason.ESTOP,
-                      Reason.DOOR_OPEN):
+        if reason in (
+            Reason.FAULT_ACTIVE,
+            Reason.ALARM,
+            Reason.CAUSE_PERSISTS,
+            Reason.ESTOP,
+            Reason.DOOR_OPEN,
+        ):
             err = self._fault_error(status)
             if err is not None:
                 return err
@@ -893,7 +948,10 @@ class HandshakeDriver(ABC, Generic[S]):
         return DeviceFault(text, code=h.alarm_code)
 
     async def _issue(
-        self, code: Command, params: CommandParams, deadline: Deadline,
+        self,
+        code: Command,
+        params: CommandParams,
+        deadline: Deadline,
         precheck: Callable[[S], None] | None = None,
     ) -> tuple[int, S]:
         """Write one command with a fresh toggle and wait for its echo.
@@ -910,9 +968,11 @@ class HandshakeDriver(ABC, Generic[S]):
         if code in (Command.HOME, Command.MOVE_ABS, Command.MOVE_POSE):
             # Axes braking after an alarm or STOP (BUSY, but no command running): wait for
             # standstill rather than refuse; a running command is refused by the precheck.
-            while (self._header(status).has(StatusBit.BUSY)
-                   and self._header(status).cmd_result != CommandResult.BUSY
-                   and not deadline.expired()):
+            while (
+                self._header(status).has(StatusBit.BUSY)
+                and self._header(status).cmd_result != CommandResult.BUSY
+                and not deadline.expired()
+            ):
                 await asyncio.sleep(self.poll_period_s)
                 status = await self._read(deadline, heartbeat=checked)
         if precheck is not None:
@@ -936,9 +996,15 @@ class HandshakeDriver(ABC, Generic[S]):
             await asyncio.sleep(self.poll_period_s)
 
     async def _wait(
-        self, word: int, status: S, deadline: Deadline, verb: str,
-        finished: Callable[[S], bool], check: Callable[[S], None] | None = None,
-        *, faults: bool = True,
+        self,
+        word: int,
+        status: S,
+        deadline: Deadline,
+        verb: str,
+        finished: Callable[[S], bool],
+        check: Callable[[S], None] | None = None,
+        *,
+        faults: bool = True,
     ) -> S:
         """Poll until ``finished(status)`` after the command reports DONE.
 
@@ -999,8 +1065,12 @@ class HandshakeDriver(ABC, Generic[S]):
         try:
             word, status = await self._issue(Command.RESET, CommandParams(), deadline)
             await self._wait(
-                word, status, deadline, "RESET",
-                lambda s: not self._header(s).has(StatusBit.FAULT), faults=False,
+                word,
+                status,
+                deadline,
+                "RESET",
+                lambda s: not self._header(s).has(StatusBit.FAULT),
+                faults=False,
             )
         finally:
             self._lock.release()

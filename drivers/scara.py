@@ -48,15 +48,23 @@ JOINTS = ("J1", "J2", "J3", "J4")
 JOINT_UNITS = ("deg", "deg", "mm", "deg")
 
 POSES: dict[str, int] = {
-    "P5.1": 1, "P5.2": 2, "P5.3": 3, "P6.1": 4, "P6.2": 5, "P6.3": 6, "HOME": 7,
+    "P5.1": 1,
+    "P5.2": 2,
+    "P5.3": 3,
+    "P6.1": 4,
+    "P6.2": 5,
+    "P6.3": 6,
+    "HOME": 7,
 }
 """Named lower-arm poses and their pose numbers (P5.n left arm, P6.n right arm)."""
 POSE_NAMES: dict[int, str] = {v: k for k, v in POSES.items()}
 
 SCARA_ALARMS: dict[int, AlarmInfo] = {
     **{301 + i: AlarmInfo(301 + i, f"{j} servo alarm", AxisAlarm) for i, j in enumerate(JOINTS)},
-    **{311 + i: AlarmInfo(311 + i, f"{j} following error (not in position)", AxisAlarm)
-       for i, j in enumerate(JOINTS)},
+    **{
+        311 + i: AlarmInfo(311 + i, f"{j} following error (not in position)", AxisAlarm)
+        for i, j in enumerate(JOINTS)
+    },
     **{321 + i: AlarmInfo(321 + i, f"{j} joint limit", AxisAlarm) for i, j in enumerate(JOINTS)},
     340: AlarmInfo(340, "homing failed", AxisAlarm),
     **COMMON_ALARMS,
@@ -96,9 +104,8 @@ def decode_scara_status(words: Sequence[int]) -> ScaraFrame:
     """Decode the 24-register status block; any inconsistency is a :class:`ProtocolError`."""
     what = "SCARA status"
     w = check_words(words, STATUS_COUNT, what)
-    header = decode_header(w[:HEADER_COUNT], map_id=SCARA_MAP_ID, alarms=SCARA_ALARMS,
-                           what=what)
-    j1, j2, j3, j4 = (decode_dint(w[i:i + 2]) for i in range(10, 18, 2))
+    header = decode_header(w[:HEADER_COUNT], map_id=SCARA_MAP_ID, alarms=SCARA_ALARMS, what=what)
+    j1, j2, j3, j4 = (decode_dint(w[i : i + 2]) for i in range(10, 18, 2))
     pose_no = w[18]
     if pose_no and pose_no not in POSE_NAMES:
         raise ProtocolError(f"{what}: POSE_ACT {pose_no} is not a taught pose number")
@@ -135,15 +142,20 @@ class JointLimits:
 
     def check(self, joints: Sequence[float]) -> None:
         if len(joints) != len(JOINTS):
-            raise LimitError(f"SCARA joint target needs {len(JOINTS)} values "
-                             f"(J1, J2 deg, J3 mm, J4 deg), got {len(joints)}")
-        for name, unit, value, (lo, hi) in zip(JOINTS, JOINT_UNITS, joints, self.ranges(),
-                                               strict=True):
+            raise LimitError(
+                f"SCARA joint target needs {len(JOINTS)} values "
+                f"(J1, J2 deg, J3 mm, J4 deg), got {len(joints)}"
+            )
+        for name, unit, value, (lo, hi) in zip(
+            JOINTS, JOINT_UNITS, joints, self.ranges(), strict=True
+        ):
             if not math.isfinite(value):
                 raise LimitError(f"SCARA target {name}={value!r} is not a finite number")
             if not lo <= value <= hi:
-                raise LimitError(f"SCARA target {name}={value} {unit} outside the joint "
-                                 f"limits [{lo}, {hi}]; nothing was sent")
+                raise LimitError(
+                    f"SCARA target {name}={value} {unit} outside the joint "
+                    f"limits [{lo}, {hi}]; nothing was sent"
+                )
 
 
 class ModbusScara(HandshakeDriver[ScaraFrame]):
@@ -179,13 +191,21 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
             raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
-        link = ModbusLink(LinkConfig(
-            host=host, port=port, device_id=device_id, name="SCARA",
-            request_timeout_s=request_timeout_s, connect_timeout_s=connect_timeout_s,
-            heartbeat_period_s=heartbeat_period_s, peer_watchdog_s=watchdog_s,
-            backoff_initial_s=backoff_initial_s, backoff_max_s=backoff_max_s,
-            identity=(SCARA_MAP_ID, MAP_VERSION),
-        ))
+        link = ModbusLink(
+            LinkConfig(
+                host=host,
+                port=port,
+                device_id=device_id,
+                name="SCARA",
+                request_timeout_s=request_timeout_s,
+                connect_timeout_s=connect_timeout_s,
+                heartbeat_period_s=heartbeat_period_s,
+                peer_watchdog_s=watchdog_s,
+                backoff_initial_s=backoff_initial_s,
+                backoff_max_s=backoff_max_s,
+                identity=(SCARA_MAP_ID, MAP_VERSION),
+            )
+        )
         super().__init__(link, poll_period_s=poll_period_s, ack_timeout_s=ack_timeout_s)
         self.joint_limits = joint_limits or JointLimits()
         self.tolerance = tolerance
@@ -214,8 +234,15 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
         return None if self._last is None else self._last.to_status(self.link.state)
 
     async def _motion(
-        self, code: Command, params: CommandParams, timeout_s: float | None, verb: str,
-        *, need_homed: bool, pose_no: int, joints: Sequence[float] | None,
+        self,
+        code: Command,
+        params: CommandParams,
+        timeout_s: float | None,
+        verb: str,
+        *,
+        need_homed: bool,
+        pose_no: int,
+        joints: Sequence[float] | None,
     ) -> None:
         deadline = Deadline(timeout_s)
 
@@ -224,13 +251,16 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
                 return False
             if joints is None:
                 return True
-            return all(abs(a - t) <= self.tolerance for a, t in zip(s.joint_values, joints,
-                                                                    strict=True))
+            return all(
+                abs(a - t) <= self.tolerance for a, t in zip(s.joint_values, joints, strict=True)
+            )
 
         await self._locked(deadline)
         try:
             word, frame = await self._issue(
-                code, params, deadline,
+                code,
+                params,
+                deadline,
                 lambda s: self._check_can_move(s, verb, need_homed=need_homed),
             )
             try:
@@ -243,8 +273,15 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
 
     async def home(self, timeout_s: float | None = None) -> None:
         """Home the robot and bring it to the HOME pose."""
-        await self._motion(Command.HOME, CommandParams(speed_pct=self.speed_pct), timeout_s,
-                           "HOME", need_homed=False, pose_no=POSES["HOME"], joints=None)
+        await self._motion(
+            Command.HOME,
+            CommandParams(speed_pct=self.speed_pct),
+            timeout_s,
+            "HOME",
+            need_homed=False,
+            pose_no=POSES["HOME"],
+            joints=None,
+        )
 
     async def move_to_pose(self, pose: str, timeout_s: float | None = None) -> None:
         """Move to a taught pose ("P5.1" .. "P6.3", "HOME"); unknown names are a LimitError."""
@@ -252,8 +289,13 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
         if pose_no is None:
             raise LimitError(f"unknown SCARA pose {pose!r}; known poses: {', '.join(POSES)}")
         await self._motion(
-            Command.MOVE_POSE, CommandParams(speed_pct=self.speed_pct, pose_no=pose_no),
-            timeout_s, f"MOVE_POSE {pose}", need_homed=True, pose_no=pose_no, joints=None,
+            Command.MOVE_POSE,
+            CommandParams(speed_pct=self.speed_pct, pose_no=pose_no),
+            timeout_s,
+            f"MOVE_POSE {pose}",
+            need_homed=True,
+            pose_no=pose_no,
+            joints=None,
         )
 
     async def move_joints(
@@ -265,6 +307,11 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
         c = tuple(to_counts(j, n) for j, n in zip(joints, JOINTS, strict=True))
         counts = (c[0], c[1], c[2], c[3])
         await self._motion(
-            Command.MOVE_ABS, CommandParams(counts, self.speed_pct), timeout_s, "MOVE_ABS",
-            need_homed=True, pose_no=0, joints=joints,
+            Command.MOVE_ABS,
+            CommandParams(counts, self.speed_pct),
+            timeout_s,
+            "MOVE_ABS",
+            need_homed=True,
+            pose_no=0,
+            joints=joints,
         )

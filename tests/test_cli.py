@@ -23,8 +23,15 @@ from drivers.sim.world import Placement as WorldPlacement
 ROOT = Path(__file__).resolve().parents[1]
 TABLE4 = ROOT / "cellctl" / "data" / "paper" / "table4_raw.csv"
 FEATURE_IDS = ["P1", "P2", "P3", "P4", "P5", "P6"]
-FEATURE_KEYS = {"id", "nominal_mm", "measured_mm", "deviation_mm", "tolerance_mm",
-                "uncertainty_mm", "status"}
+FEATURE_KEYS = {
+    "id",
+    "nominal_mm",
+    "measured_mm",
+    "deviation_mm",
+    "tolerance_mm",
+    "uncertainty_mm",
+    "status",
+}
 FIT_KEYS = {"method", "rms_mm", "max_mm", "rotation", "translation_mm"}
 
 
@@ -32,8 +39,13 @@ def _run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedP
     full_env = {k: v for k, v in os.environ.items() if k != CALIBRATION_ENV}
     full_env.update(env or {})
     return subprocess.run(
-        [sys.executable, "-m", "cellctl", *args], capture_output=True, text=True,
-        cwd=ROOT, env=full_env, timeout=120, check=False,
+        [sys.executable, "-m", "cellctl", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=full_env,
+        timeout=120,
+        check=False,
     )
 
 
@@ -54,8 +66,10 @@ def _check_contract(doc: dict[str, Any]) -> None:
             assert len(feature[key]) == 3 and all(isinstance(v, float) for v in feature[key])
         assert feature["status"] in ("ok", "out", "uncertain")
         np.testing.assert_allclose(
-            np.subtract(feature["measured_mm"], feature["nominal_mm"]), feature["deviation_mm"],
-            atol=1e-9)
+            np.subtract(feature["measured_mm"], feature["nominal_mm"]),
+            feature["deviation_mm"],
+            atol=1e-9,
+        )
 
 
 def test_evaluate_json_subprocess_paper_without_compensation() -> None:
@@ -65,7 +79,7 @@ def test_evaluate_json_subprocess_paper_without_compensation() -> None:
     doc = json.loads(proc.stdout)
     _check_contract(doc)
     assert doc["decision"] == "reject"
-    assert doc["fit"]["method"] == "simplex"            # the program's default
+    assert doc["fit"]["method"] == "simplex"  # the program's default
     p6 = doc["features"][5]
     assert p6["status"] == "out" and p6["deviation_mm"][1] > 1.2
     assert doc["calibration"] is None and doc["compensated"] is False
@@ -75,8 +89,7 @@ def test_evaluate_json_subprocess_paper_without_compensation() -> None:
 
 
 def test_evaluate_with_calibration_and_fit_options() -> None:
-    proc = _run("evaluate", "--paper", "--calibration", "paper-table3", "--fit", "kabsch",
-                "--json")
+    proc = _run("evaluate", "--paper", "--calibration", "paper-table3", "--fit", "kabsch", "--json")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     _check_contract(doc)
@@ -95,8 +108,9 @@ def test_default_calibration_comes_from_the_environment_else_a_warning() -> None
     active = _run("evaluate", "--paper", "--json", env={CALIBRATION_ENV: "paper-table3"})
     assert active.returncode == 0 and active.stderr == ""
     assert json.loads(active.stdout)["calibration"]["name"] == "paper-table3"
-    forced = _run("evaluate", "--paper", "--json", "--no-compensation",
-                  env={CALIBRATION_ENV: "paper-table3"})
+    forced = _run(
+        "evaluate", "--paper", "--json", "--no-compensation", env={CALIBRATION_ENV: "paper-table3"}
+    )
     assert json.loads(forced.stdout)["calibration"] is None
     broken = _run("evaluate", "--paper", env={CALIBRATION_ENV: "no-such-calibration"})
     assert broken.returncode == 2 and "no-such-calibration" in broken.stderr
@@ -126,7 +140,11 @@ def _paper_lines() -> list[str]:
     ],
 )
 def test_bad_files_exit_2_with_one_line_naming_the_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], mutate: Any, line: int, fragment: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    mutate: Any,
+    line: int,
+    fragment: str,
 ) -> None:
     path = tmp_path / "bad.csv"
     path.write_text("\n".join(mutate(_paper_lines())) + "\n")
@@ -154,8 +172,8 @@ def test_bad_file_in_a_subprocess(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "argv",
     [
-        ["evaluate"],                                               # neither FILE nor --paper
-        ["evaluate", str(TABLE4), "--paper"],                       # both
+        ["evaluate"],  # neither FILE nor --paper
+        ["evaluate", str(TABLE4), "--paper"],  # both
         ["evaluate", "--paper", "--calibration", "paper-table3", "--no-compensation"],
         ["evaluate", "--paper", "--fit", "lsq"],
         ["evaluate", "--paper", "--samples", "0"],
@@ -197,22 +215,39 @@ def _golden_files(tmp_path: Path, n: int) -> list[str]:
         raw = world.raw_measurements(Load(world.golden, placement), rng)
         path = tmp_path / f"golden{i}.csv"
         World.write_raw_csv(path, raw)
-        args += ([str(path)] if i == 0 else ["--golden", str(path)]) + ["--reference",
-                                                                        str(reference)]
+        args += ([str(path)] if i == 0 else ["--golden", str(path)]) + [
+            "--reference",
+            str(reference),
+        ]
     return args
 
 
 def test_calibrate_writes_a_loadable_file(tmp_path: Path) -> None:
     out = tmp_path / "cal.json"
-    proc = _run("calibrate", *_golden_files(tmp_path, 4), "--out", str(out), "--name", "cell-7",
-                "--sensor-noise-mm", "0.01")
+    proc = _run(
+        "calibrate",
+        *_golden_files(tmp_path, 4),
+        "--out",
+        str(out),
+        "--name",
+        "cell-7",
+        "--sensor-noise-mm",
+        "0.01",
+    )
     assert proc.returncode == 0, proc.stderr
     cal = load_calibration(out)
     assert cal.name == "cell-7" and cal.sensor_noise_mm == 0.01
     assert cal.covariance is not None
     text = proc.stdout
-    for word in ("k_x1", "std. uncertainty", "condition number", "rank", "residuals before",
-                 "residuals after", "unidentifiable"):
+    for word in (
+        "k_x1",
+        "std. uncertainty",
+        "condition number",
+        "rank",
+        "residuals before",
+        "residuals after",
+        "unidentifiable",
+    ):
         assert word in text
     rms = {}
     for line in text.splitlines():
@@ -235,8 +270,10 @@ def test_calibrate_json_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture
     assert doc["rms_after_mm"] < doc["rms_before_mm"]
     assert set(doc["free"]) | set(doc["fixed"]) == set(doc["parameters"])
     # A golden file without its reference.
-    assert main(["calibrate", args[0], "--golden", args[0], "--reference", args[2],
-                 "--out", str(out)]) == 2
+    assert (
+        main(["calibrate", args[0], "--golden", args[0], "--reference", args[2], "--out", str(out)])
+        == 2
+    )
     assert "needs its --reference" in capsys.readouterr().err
     # A reference lacking points the golden file has.
     short_ref = tmp_path / "short.csv"
@@ -258,8 +295,10 @@ def test_bench_evaluate_prints_json() -> None:
         for entry in doc[mode].values():
             assert entry["median_ms"] > 0 and entry["p95_ms"] >= entry["min_ms"]
         assert doc[mode]["kabsch"]["ratio_to_kabsch"] == 1.0
-    assert doc["with_uncertainty"]["kabsch"]["median_ms"] > \
-        doc["without_uncertainty"]["kabsch"]["median_ms"]
+    assert (
+        doc["with_uncertainty"]["kabsch"]["median_ms"]
+        > doc["without_uncertainty"]["kabsch"]["median_ms"]
+    )
 
 
 def test_bench_evaluate_table(capsys: pytest.CaptureFixture[str]) -> None:

@@ -78,8 +78,9 @@ def test_table6_without_compensation_is_reproduced(uncompensated: EvaluationResu
 def test_simplex_and_kabsch_agree() -> None:
     kabsch, simplex = _evaluate(None, "kabsch"), _evaluate(None, "simplex")
     for fid in FEATURES:
-        assert np.abs(kabsch.feature(fid).measured_mm - simplex.feature(fid).measured_mm).max() \
-            <= 0.01
+        assert (
+            np.abs(kabsch.feature(fid).measured_mm - simplex.feature(fid).measured_mm).max() <= 0.01
+        )
     np.testing.assert_allclose(simplex.fit.rms_mm, kabsch.fit.rms_mm, atol=1e-6)
 
 
@@ -94,7 +95,7 @@ def test_minimax_does_not_reproduce_table5() -> None:
 
 def test_uncompensated_part_is_rejected_for_p6_y(uncompensated: EvaluationResult) -> None:
     p6 = uncompensated.feature("P6")
-    assert p6.deviation_mm[1] > 1.0 + p6.uncertainty_mm[1]   # 1.23 > 1.0 + U: proven out
+    assert p6.deviation_mm[1] > 1.0 + p6.uncertainty_mm[1]  # 1.23 > 1.0 + U: proven out
     assert p6.axis_status[1] == "out" and p6.status == "out"
     assert uncompensated.decision.decision == "reject"
     assert "P6 out of tolerance (y)" in uncompensated.decision.reasons
@@ -110,22 +111,31 @@ def _alternative_reading(cal: Calibration) -> Calibration:
     """
     gantry = cal.gantry.replace(cos_psi_x=-cal.gantry.cos_psi_x)
     return Calibration(
-        name=f"{cal.name}-alt", created_at=cal.created_at, gantry=gantry,
-        covariance=cal.covariance, standard_uncertainty=cal.standard_uncertainty,
-        sensor_noise_mm=cal.sensor_noise_mm, method=cal.method, source=cal.source,
+        name=f"{cal.name}-alt",
+        created_at=cal.created_at,
+        gantry=gantry,
+        covariance=cal.covariance,
+        standard_uncertainty=cal.standard_uncertainty,
+        sensor_noise_mm=cal.sensor_noise_mm,
+        method=cal.method,
+        source=cal.source,
         checksum=cal.checksum,
     )
 
 
 def test_with_paper_table3_compensation() -> None:
     cal = load_calibration("paper-table3")
-    readings = {"model (x = B_x + Z' cos psi_x)": cal, "alternative (x = B_x - Z' cos psi_x)":
-                _alternative_reading(cal)}
+    readings = {
+        "model (x = B_x + Z' cos psi_x)": cal,
+        "alternative (x = B_x - Z' cos psi_x)": _alternative_reading(cal),
+    }
     results = {name: _evaluate(c, "simplex") for name, c in readings.items()}
     uncompensated = _evaluate(None, "simplex")
 
-    print("\nWith compensation (paper-table3), fit simplex. Distance of each point from the "
-          "printed Table 5 'with' values (mm), per reading:")
+    print(
+        "\nWith compensation (paper-table3), fit simplex. Distance of each point from the "
+        "printed Table 5 'with' values (mm), per reading:"
+    )
     print(f"  {'':<4}" + "".join(f"{name:>40}" for name in readings))
     worst: dict[str, float] = {}
     for fid in FEATURES:
@@ -133,16 +143,18 @@ def test_with_paper_table3_compensation() -> None:
         for name, res in results.items():
             diff = res.feature(fid).measured_mm - T5_WITH[fid]
             worst[name] = max(worst.get(name, 0.0), float(np.abs(diff).max()))
-            cells.append(f"|d|={np.linalg.norm(diff):.3f} "
-                         f"({', '.join(f'{v:+.3f}' for v in diff)})")
+            cells.append(f"|d|={np.linalg.norm(diff):.3f} ({', '.join(f'{v:+.3f}' for v in diff)})")
         print(f"  {fid:<4}" + "".join(f"{c:>40}" for c in cells))
     for name, res in results.items():
-        t6 = max(float(np.abs(np.abs(res.feature(f).deviation_mm) - T6_WITH[f]).max())
-                 for f in FEATURES)
-        print(f"  {name}: max |dev| {res.max_abs_deviation_mm:.3f} mm (paper 0.700, "
-              f"uncompensated {uncompensated.max_abs_deviation_mm:.3f}); worst axis distance "
-              f"to Table 5 'with' {worst[name]:.3f} mm, to Table 6 'with' {t6:.3f} mm; "
-              f"decision {res.decision.decision}")
+        t6 = max(
+            float(np.abs(np.abs(res.feature(f).deviation_mm) - T6_WITH[f]).max()) for f in FEATURES
+        )
+        print(
+            f"  {name}: max |dev| {res.max_abs_deviation_mm:.3f} mm (paper 0.700, "
+            f"uncompensated {uncompensated.max_abs_deviation_mm:.3f}); worst axis distance "
+            f"to Table 5 'with' {worst[name]:.3f} mm, to Table 6 'with' {t6:.3f} mm; "
+            f"decision {res.decision.decision}"
+        )
 
     model = results["model (x = B_x + Z' cos psi_x)"]
     # The headline of the paper: compensation brings the maximum deviation to about 0.7 mm.

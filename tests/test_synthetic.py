@@ -40,8 +40,9 @@ GOLDEN_PLACEMENTS = ((0, 0, 0), (250, 150, 8), (-250, -150, -8), (200, -200, 15)
 FloatArray = NDArray[np.float64]
 
 
-def _circle_plane_crossing(p1: FloatArray, p2: FloatArray, p3: FloatArray, z0: float,
-                           nominal: FloatArray) -> FloatArray:
+def _circle_plane_crossing(
+    p1: FloatArray, p2: FloatArray, p3: FloatArray, z0: float, nominal: FloatArray
+) -> FloatArray:
     """Circle through three points (centre from three linear equations) cut by z = z0, written
     as r (cos t u + sin t v) with rho cos(t - phi) = z0 - c_z; the crossing nearest nominal."""
     n = np.cross(p2 - p1, p3 - p1)
@@ -80,8 +81,10 @@ def _calibrate(world: World, rng: np.random.Generator) -> Calibration:
     nominal = WorldPlacement.nominal_fixture()
     placements = []
     for dx, dy, rz in GOLDEN_PLACEMENTS:
-        where = WorldPlacement(Rotation.from_euler("z", rz, degrees=True) * nominal.rotation,
-                               nominal.translation_mm + np.array([dx, dy, 0.0]))
+        where = WorldPlacement(
+            Rotation.from_euler("z", rz, degrees=True) * nominal.rotation,
+            nominal.translation_mm + np.array([dx, dy, 0.0]),
+        )
         raw = world.raw_measurements(Load(world.golden, where), rng)
         placements.append(Placement.from_points(raw, world.golden.reference_mm()))
     result = calibrate_gantry(placements, sensor_noise_mm=SENSOR_NOISE_MM)
@@ -92,7 +95,7 @@ def _calibrate(world: World, rng: np.random.Generator) -> Calibration:
 def test_compensated_deviations_match_the_truth_and_u_covers_the_error() -> None:
     program = load_program()
     mask = np.ones((6, 3), dtype=bool)
-    mask[4:, 2] = False                         # P5/P6 z: on the plane by construction
+    mask[4:, 2] = False  # P5/P6 z: on the plane by construction
     z_scores = []
     uncompensated_errors = []
     for w in range(WORLDS):
@@ -112,15 +115,18 @@ def test_compensated_deviations_match_the_truth_and_u_covers_the_error() -> None
             if k == 0:
                 plain = evaluate_part(raw, program, None, monte_carlo=False)
                 uncompensated_errors.append(
-                    np.abs(plain.deviations_mm - _true_deviations(part)).max())
+                    np.abs(plain.deviations_mm - _true_deviations(part)).max()
+                )
     z = np.abs(np.array(z_scores))
     within_3u = float(np.mean(z <= 3.0))
     coverage = float(np.mean(z <= 2.0))
     per_characteristic = np.mean(z <= 2.0, axis=0)
-    print(f"\n{z.shape[0]} parts x {z.shape[1]} characteristics: coverage of U (k=2) "
-          f"{coverage:.4f}, within 3u {within_3u:.4f}, max |error|/u {z.max():.2f}; "
-          f"per characteristic coverage {np.round(per_characteristic, 2).tolist()}; "
-          f"uncompensated max error per world {np.round(uncompensated_errors, 3).tolist()} mm")
+    print(
+        f"\n{z.shape[0]} parts x {z.shape[1]} characteristics: coverage of U (k=2) "
+        f"{coverage:.4f}, within 3u {within_3u:.4f}, max |error|/u {z.max():.2f}; "
+        f"per characteristic coverage {np.round(per_characteristic, 2).tolist()}; "
+        f"uncompensated max error per world {np.round(uncompensated_errors, 3).tolist()} mm"
+    )
     assert within_3u >= 0.99
     assert z.max() < 5.0
     assert 0.90 <= coverage <= 0.99

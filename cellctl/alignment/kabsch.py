@@ -155,23 +155,25 @@ def refine_fit_batch(
     # Component-major layout: p[k] is (N, B) for coordinate k, so every operation runs over
     # long contiguous rows; numpy's per-call overhead on (B, N, 3) arrays with a last axis of
     # 3 made the same algorithm slower than the batched SVD.
-    p = np.ascontiguousarray(np.moveaxis(points, (0, 1, 2), (2, 1, 0)))   # (3, N, B)
-    d = design.T[:, :, None]                                              # (3, N, 1)
+    p = np.ascontiguousarray(np.moveaxis(points, (0, 1, 2), (2, 1, 0)))  # (3, N, B)
+    d = design.T[:, :, None]  # (3, N, 1)
     b = measured.shape[0]
-    rot = np.broadcast_to(start.rotation[:, :, None], (3, 3, b)).copy()   # rot[i, j] is (B,)
+    rot = np.broadcast_to(start.rotation[:, :, None], (3, 3, b)).copy()  # rot[i, j] is (B,)
     trans = np.broadcast_to(start.translation_mm[:, None], (3, b)).copy()
     for _ in range(iterations):
-        centroid = p.mean(axis=1)                                         # (3, B)
+        centroid = p.mean(axis=1)  # (3, B)
         v = p - centroid[:, None, :]
         r = p - d
-        torque = np.stack([
-            (v[1] * r[2] - v[2] * r[1]).sum(axis=0),
-            (v[2] * r[0] - v[0] * r[2]).sum(axis=0),
-            (v[0] * r[1] - v[1] * r[0]).sum(axis=0),
-        ])                                                                # (3, B)
+        torque = np.stack(
+            [
+                (v[1] * r[2] - v[2] * r[1]).sum(axis=0),
+                (v[2] * r[0] - v[0] * r[2]).sum(axis=0),
+                (v[0] * r[1] - v[1] * r[0]).sum(axis=0),
+            ]
+        )  # (3, B)
         omega = -(inv @ torque)
         tau = -r.mean(axis=1)
-        step = _rodrigues_components(omega)                               # (3, 3, B)
+        step = _rodrigues_components(omega)  # (3, 3, B)
         # p -> step (p - centroid) + centroid + tau, composed onto the running pose.
         shift = centroid + tau - np.einsum("ijb,jb->ib", step, centroid)
         p = np.einsum("ijb,jnb->inb", step, p) + shift[:, None, :]
@@ -190,8 +192,10 @@ def _rodrigues_components(omega: FloatArray) -> FloatArray:
     # Series of sin(t)/t and (1 - cos t)/t^2 below 1e-4 rad; truncation error below 1e-18.
     s = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
     c = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / safe2)
-    return np.array([
-        [1.0 - c * (wy * wy + wz * wz), c * wx * wy - s * wz, c * wx * wz + s * wy],
-        [c * wx * wy + s * wz, 1.0 - c * (wx * wx + wz * wz), c * wy * wz - s * wx],
-        [c * wx * wz - s * wy, c * wy * wz + s * wx, 1.0 - c * (wx * wx + wy * wy)],
-    ])
+    return np.array(
+        [
+            [1.0 - c * (wy * wy + wz * wz), c * wx * wy - s * wz, c * wx * wz + s * wy],
+            [c * wx * wy + s * wz, 1.0 - c * (wx * wx + wz * wz), c * wy * wz - s * wx],
+            [c * wx * wz - s * wy, c * wy * wz + s * wx, 1.0 - c * (wx * wx + wy * wy)],
+        ]
+    )

@@ -57,17 +57,28 @@ def fit_minimax(
 
     y0 = np.append(np.zeros(6), start.max_mm**2)
     res = minimize(
-        lambda y: float(y[6]), y0, jac=lambda y: _OBJECTIVE_GRAD, method="SLSQP",
+        lambda y: float(y[6]),
+        y0,
+        jac=lambda y: _OBJECTIVE_GRAD,
+        method="SLSQP",
         constraints=[{"type": "ineq", "fun": slack, "jac": slack_jac}],
         options={"ftol": ftol, "maxiter": int(maxiter)},
     )
     result = FitResult.from_transform(
-        "minimax", pose.transform(np.asarray(res.x[:6], dtype=np.float64)), measured, design,
-        iterations=int(res.nit), converged=bool(res.success),
+        "minimax",
+        pose.transform(np.asarray(res.x[:6], dtype=np.float64)),
+        measured,
+        design,
+        iterations=int(res.nit),
+        converged=bool(res.success),
     )
     if not np.isfinite(result.max_mm) or result.max_mm > start.max_mm:
         return FitResult.from_transform(
-            "minimax", start.transform, measured, design,
-            iterations=int(res.nit), converged=False,
+            "minimax",
+            start.transform,
+            measured,
+            design,
+            iterations=int(res.nit),
+            converged=False,
         )
     return result

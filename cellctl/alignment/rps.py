@@ -61,7 +61,8 @@ def _lock_mask(locks: Mapping[int, str], n_points: int) -> BoolArray:
 def _describe(mask: BoolArray) -> str:
     return ", ".join(
         f"{i}: {''.join(a for a, on in zip(_AXES, row, strict=True) if on)}"
-        for i, row in enumerate(mask) if row.any()
+        for i, row in enumerate(mask)
+        if row.any()
     )
 
 
@@ -105,8 +106,13 @@ def fit_rps(
     # from the Kabsch pose, which selects the solution nearest the least-squares fit. With more
     # than six locks this is their least-squares compromise, accepted only if it is exact.
     res = least_squares(
-        locked_residuals, x0, jac=lambda x: pose.jacobian(based, x)[mask], method="lm",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15,
+        locked_residuals,
+        x0,
+        jac=lambda x: pose.jacobian(based, x)[mask],
+        method="lm",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
     )
     x = np.asarray(res.x, dtype=np.float64)
     miss = np.abs(locked_residuals(x))
@@ -114,8 +120,8 @@ def fit_rps(
         worst = np.argwhere(mask)[int(np.nanargmax(miss))]
         hint = (
             "more than six locked coordinates can only all hold for a perfect part"
-            if mask.sum() > 6 else
-            "no rigid pose satisfies them; a point locked along the line to another locked "
+            if mask.sum() > 6
+            else "no rigid pose satisfies them; a point locked along the line to another locked "
             "point asks for a distance the part may not have (lock the directions across it)"
         )
         raise FitError(
@@ -124,6 +130,10 @@ def fit_rps(
             f"{float(np.nanmax(miss)):.6g} mm (tolerance {tol_mm:g} mm); {hint}"
         )
     return FitResult.from_transform(
-        "rps", pose.transform(x), measured, design,
-        iterations=int(res.nfev), converged=bool(res.success),
+        "rps",
+        pose.transform(x),
+        measured,
+        design,
+        iterations=int(res.nfev),
+        converged=bool(res.success),
     )

@@ -81,8 +81,10 @@ def _sum_of_squares_objective(
         else:
             th = math.sqrt(th2)
             s, cc = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-        r00, r11, r22 = 1.0 - cc * (b * b + c * c), 1.0 - cc * (a * a + c * c), 1.0 - cc * (
-            a * a + b * b
+        r00, r11, r22 = (
+            1.0 - cc * (b * b + c * c),
+            1.0 - cc * (a * a + c * c),
+            1.0 - cc * (a * a + b * b),
         )
         r01, r10 = cc * a * b - s * c, cc * a * b + s * c
         r02, r20 = cc * a * c + s * b, cc * a * c - s * b
@@ -140,14 +142,15 @@ def fit_simplex(
 
     objective = _sum_of_squares_objective(q_c, d_c, pose.length_mm)
 
-    options = {"xatol": xatol, "fatol": fatol, "maxiter": int(maxiter),
-               "maxfev": 10 * int(maxiter)}
+    options = {"xatol": xatol, "fatol": fatol, "maxiter": int(maxiter), "maxfev": 10 * int(maxiter)}
     x = np.zeros(6)
     iterations = 0
     converged = False
     for _ in range(1 + int(restarts)):
         res = minimize(
-            objective, x, method="Nelder-Mead",
+            objective,
+            x,
+            method="Nelder-Mead",
             options={**options, "initial_simplex": regular_simplex(x, size_mm)},
         )
         x = np.asarray(res.x, dtype=np.float64)

@@ -44,12 +44,32 @@ CALIBRATION_FORMAT = "cellctl-calibration"
 CALIBRATION_VERSION = 1
 MODEL_NAME = "gantry-3d"
 CHECKSUM_ALGORITHM = "sha256"
-KNOWN_SECTIONS: frozenset[str] = frozenset({
-    "format", "version", "name", "created_at", "model", "gantry", "sensor_noise_mm", "method",
-    "source", "checksum",
-})
-_GANTRY_KEYS = frozenset({"parameters", "angles_deg", "standard_uncertainty", "covariance",
-                          "fixed", "unidentifiable", "condition_number", "rank"})
+KNOWN_SECTIONS: frozenset[str] = frozenset(
+    {
+        "format",
+        "version",
+        "name",
+        "created_at",
+        "model",
+        "gantry",
+        "sensor_noise_mm",
+        "method",
+        "source",
+        "checksum",
+    }
+)
+_GANTRY_KEYS = frozenset(
+    {
+        "parameters",
+        "angles_deg",
+        "standard_uncertainty",
+        "covariance",
+        "fixed",
+        "unidentifiable",
+        "condition_number",
+        "rank",
+    }
+)
 # l0 is a cell constant; a file for another cell differs by far more than this.
 _L0_TOL_MM = 1e-6
 
@@ -93,8 +113,9 @@ def document_checksum(document: Mapping[str, Any]) -> str:
     """sha256 hex digest of the canonical JSON of ``document`` without its ``"checksum"``."""
     body = {k: v for k, v in document.items() if k != "checksum"}
     try:
-        text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                          allow_nan=False)
+        text = json.dumps(
+            body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+        )
     except ValueError as exc:
         raise CalibrationFileError(f"calibration contains a non-finite number: {exc}") from exc
     return hashlib.sha256(text.encode("ascii")).hexdigest()
@@ -119,8 +140,11 @@ def _document(cal: Calibration) -> dict[str, Any]:
             "parameters": cal.gantry.as_dict(),
             "angles_deg": cal.gantry.angles_deg(),
             "standard_uncertainty": {
-                n: (None if cal.standard_uncertainty.get(n) is None
-                    else float(cal.standard_uncertainty[n]))  # type: ignore[arg-type]
+                n: (
+                    None
+                    if cal.standard_uncertainty.get(n) is None
+                    else float(cal.standard_uncertainty[n])
+                )  # type: ignore[arg-type]
                 for n in PARAMETER_NAMES
             },
             "covariance": cov,
@@ -169,8 +193,9 @@ def bundled_calibrations() -> tuple[str, ...]:
     return tuple(sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json")))
 
 
-def load_calibration(path_or_bundled_name: str | Path, *, expected_l0_mm: float | None = None
-                     ) -> Calibration:
+def load_calibration(
+    path_or_bundled_name: str | Path, *, expected_l0_mm: float | None = None
+) -> Calibration:
     """Read and verify a calibration file, or a bundled one by name (e.g. ``"paper-table3"``).
 
     A string without a path separator and without the ``.json`` suffix that is not an existing
@@ -181,9 +206,13 @@ def load_calibration(path_or_bundled_name: str | Path, *, expected_l0_mm: float 
     13x13 matrix, an l0 mismatch.
     """
     text_path = str(path_or_bundled_name)
-    is_name = (isinstance(path_or_bundled_name, str) and "/" not in text_path
-               and "\\" not in text_path and not text_path.endswith(".json")
-               and not Path(text_path).exists())
+    is_name = (
+        isinstance(path_or_bundled_name, str)
+        and "/" not in text_path
+        and "\\" not in text_path
+        and not text_path.endswith(".json")
+        and not Path(text_path).exists()
+    )
     if is_name:
         names = bundled_calibrations()
         if text_path not in names:
@@ -191,15 +220,17 @@ def load_calibration(path_or_bundled_name: str | Path, *, expected_l0_mm: float 
                 f"no such calibration file or bundled calibration {text_path!r} "
                 f"(bundled: {', '.join(names) or 'none'})"
             )
-        data = (resources.files("cellctl") / "data" / "calibrations"
-                / f"{text_path}.json").read_bytes()
+        data = (
+            resources.files("cellctl") / "data" / "calibrations" / f"{text_path}.json"
+        ).read_bytes()
         where = f"bundled:{text_path}"
     else:
         try:
             data = Path(path_or_bundled_name).read_bytes()
         except OSError as exc:
-            raise CalibrationFileError(f"cannot read file: {exc.strerror or exc}",
-                                       path=text_path) from exc
+            raise CalibrationFileError(
+                f"cannot read file: {exc.strerror or exc}", path=text_path
+            ) from exc
         where = text_path
     return parse_calibration(data, where, expected_l0_mm=expected_l0_mm)
 
@@ -208,8 +239,9 @@ def _reject_constant(token: str) -> float:
     raise ValueError(f"non-finite number {token} is not allowed")
 
 
-def parse_calibration(data: bytes | str, where: str = "<calibration>", *,
-                      expected_l0_mm: float | None = None) -> Calibration:
+def parse_calibration(
+    data: bytes | str, where: str = "<calibration>", *, expected_l0_mm: float | None = None
+) -> Calibration:
     """Parse and verify calibration JSON (``where`` names the source in error messages)."""
     try:
         text = data.decode("utf-8") if isinstance(data, bytes) else data
@@ -217,8 +249,11 @@ def parse_calibration(data: bytes | str, where: str = "<calibration>", *,
     except UnicodeDecodeError as exc:
         raise CalibrationFileError(f"not a text (UTF-8) file: {exc}", path=where) from exc
     except json.JSONDecodeError as exc:
-        raise CalibrationFileError(f"not valid JSON (truncated or corrupt?): {exc.msg} at line "
-                                   f"{exc.lineno} column {exc.colno}", path=where) from exc
+        raise CalibrationFileError(
+            f"not valid JSON (truncated or corrupt?): {exc.msg} at line "
+            f"{exc.lineno} column {exc.colno}",
+            path=where,
+        ) from exc
     except ValueError as exc:
         raise CalibrationFileError(str(exc), path=where) from exc
     return _parse_document(doc, where, expected_l0_mm)
@@ -268,28 +303,37 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     doc = rd.obj(doc, "the calibration file")
     fmt = doc.get("format")
     if fmt != CALIBRATION_FORMAT:
-        raise rd.fail(f"not a cellctl calibration: format is {fmt!r}, expected "
-                      f"{CALIBRATION_FORMAT!r}")
+        raise rd.fail(
+            f"not a cellctl calibration: format is {fmt!r}, expected {CALIBRATION_FORMAT!r}"
+        )
     version = doc.get("version")
     if isinstance(version, bool) or not isinstance(version, int):
         raise rd.fail(f"version must be an integer, got {version!r:.40}")
     if version > CALIBRATION_VERSION:
-        raise rd.fail(f"calibration file version {version} was written by a newer cellctl; "
-                      f"this one reads version {CALIBRATION_VERSION}")
+        raise rd.fail(
+            f"calibration file version {version} was written by a newer cellctl; "
+            f"this one reads version {CALIBRATION_VERSION}"
+        )
     if version != CALIBRATION_VERSION:
-        raise rd.fail(f"unsupported calibration file version {version} (this cellctl reads "
-                      f"version {CALIBRATION_VERSION})")
+        raise rd.fail(
+            f"unsupported calibration file version {version} (this cellctl reads "
+            f"version {CALIBRATION_VERSION})"
+        )
     chk = rd.obj(rd.key(doc, "checksum", "the calibration file"), "checksum")
     if chk.get("algorithm") != CHECKSUM_ALGORITHM:
-        raise rd.fail(f"checksum algorithm {chk.get('algorithm')!r} is not supported "
-                      f"(expected {CHECKSUM_ALGORITHM!r})")
+        raise rd.fail(
+            f"checksum algorithm {chk.get('algorithm')!r} is not supported "
+            f"(expected {CHECKSUM_ALGORITHM!r})"
+        )
     stored = chk.get("value")
     if not isinstance(stored, str):
         raise rd.fail("checksum value is missing")
     actual = document_checksum(doc)
     if stored.lower() != actual:
-        raise rd.fail(f"checksum mismatch: the file is corrupt or was edited (stored "
-                      f"{stored[:12]}..., content gives {actual[:12]}...)")
+        raise rd.fail(
+            f"checksum mismatch: the file is corrupt or was edited (stored "
+            f"{stored[:12]}..., content gives {actual[:12]}...)"
+        )
 
     name = rd.text(rd.key(doc, "name", "the calibration file"), "name")
     created_at = rd.text(rd.key(doc, "created_at", "the calibration file"), "created_at")
@@ -301,8 +345,9 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     if l0 <= 0.0:
         raise rd.fail(f"model.l0_mm must be > 0, got {l0}")
     if expected_l0_mm is not None and abs(l0 - expected_l0_mm) > _L0_TOL_MM:
-        raise rd.fail(f"calibration is for a gantry with l0 = {l0} mm, this cell has "
-                      f"l0 = {expected_l0_mm} mm")
+        raise rd.fail(
+            f"calibration is for a gantry with l0 = {l0} mm, this cell has l0 = {expected_l0_mm} mm"
+        )
 
     g = rd.obj(rd.key(doc, "gantry", "the calibration file"), "gantry")
     extra_keys = sorted(set(g) - _GANTRY_KEYS)
@@ -324,8 +369,10 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     unc_raw = rd.obj(rd.key(g, "standard_uncertainty", "gantry"), "gantry.standard_uncertainty")
     bad = sorted(set(unc_raw) ^ set(PARAMETER_NAMES))
     if bad:
-        raise rd.fail(f"gantry.standard_uncertainty must name exactly the 13 parameters; "
-                      f"wrong or missing: {bad}")
+        raise rd.fail(
+            f"gantry.standard_uncertainty must name exactly the 13 parameters; "
+            f"wrong or missing: {bad}"
+        )
     unc: dict[str, float | None] = {}
     for n in PARAMETER_NAMES:
         v = unc_raw[n]
@@ -342,8 +389,11 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     cond_raw = g.get("condition_number")
     cond = None if cond_raw is None else rd.number(cond_raw, "gantry.condition_number")
     rank_raw = g.get("rank")
-    if rank_raw is not None and (isinstance(rank_raw, bool) or not isinstance(rank_raw, int)
-                                 or not 0 <= rank_raw <= N_PARAMETERS):
+    if rank_raw is not None and (
+        isinstance(rank_raw, bool)
+        or not isinstance(rank_raw, int)
+        or not 0 <= rank_raw <= N_PARAMETERS
+    ):
         raise rd.fail(f"gantry.rank must be an integer in 0..{N_PARAMETERS}, got {rank_raw!r}")
     noise = rd.number(rd.key(doc, "sensor_noise_mm", "the calibration file"), "sensor_noise_mm")
     if noise <= 0.0:
@@ -352,10 +402,20 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     source = rd.obj(rd.key(doc, "source", "the calibration file"), "source")
     extra = {k: v for k, v in doc.items() if k not in KNOWN_SECTIONS}
     return Calibration(
-        name=name, created_at=created_at, gantry=gantry, covariance=cov,
-        standard_uncertainty=unc, sensor_noise_mm=noise, method=method, source=source,
-        checksum=actual, fixed=fixed, unidentifiable=unident, condition_number=cond,
-        rank=rank_raw, extra_sections=extra,
+        name=name,
+        created_at=created_at,
+        gantry=gantry,
+        covariance=cov,
+        standard_uncertainty=unc,
+        sensor_noise_mm=noise,
+        method=method,
+        source=source,
+        checksum=actual,
+        fixed=fixed,
+        unidentifiable=unident,
+        condition_number=cond,
+        rank=rank_raw,
+        extra_sections=extra,
     )
 
 
@@ -372,8 +432,11 @@ def _covariance(rd: _Reader, raw: Any, unc: Mapping[str, float | None]) -> Float
     if raw is None:
         return None
     n = N_PARAMETERS
-    if (not isinstance(raw, list) or len(raw) != n
-            or not all(isinstance(r, list) and len(r) == n for r in raw)):
+    if (
+        not isinstance(raw, list)
+        or len(raw) != n
+        or not all(isinstance(r, list) and len(r) == n for r in raw)
+    ):
         raise rd.fail(f"gantry.covariance must be a {n}x{n} matrix (list of {n} lists of {n})")
     for i, row in enumerate(raw):
         for j, v in enumerate(row):
@@ -384,42 +447,55 @@ def _covariance(rd: _Reader, raw: Any, unc: Mapping[str, float | None]) -> Float
         raise rd.fail("gantry.covariance is not symmetric")
     eig = np.linalg.eigvalsh(0.5 * (cov + cov.T))
     if eig.size and eig[0] < -1e-9 * max(float(eig[-1]), 0.0) - 1e-300:
-        raise rd.fail(f"gantry.covariance is not positive semi-definite (eigenvalue "
-                      f"{eig[0]:.3g})")
+        raise rd.fail(f"gantry.covariance is not positive semi-definite (eigenvalue {eig[0]:.3g})")
     diag = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     for i, name in enumerate(PARAMETER_NAMES):
         u = unc[name]
         if u is None:
             if diag[i] > 0.0:
-                raise rd.fail(f"gantry.standard_uncertainty.{name} is null but the covariance "
-                              f"gives {diag[i]:.3g}")
+                raise rd.fail(
+                    f"gantry.standard_uncertainty.{name} is null but the covariance "
+                    f"gives {diag[i]:.3g}"
+                )
         elif abs(u - diag[i]) > 1e-6 * max(u, diag[i]):
-            raise rd.fail(f"gantry.standard_uncertainty.{name} = {u:.6g} does not match the "
-                          f"covariance diagonal ({diag[i]:.6g})")
+            raise rd.fail(
+                f"gantry.standard_uncertainty.{name} = {u:.6g} does not match the "
+                f"covariance diagonal ({diag[i]:.6g})"
+            )
     cov.setflags(write=False)
     return cov
 
 
-def source_from_placements(placements: Sequence[Placement],
-                           result: GantryCalibration | None = None) -> dict[str, Any]:
+def source_from_placements(
+    placements: Sequence[Placement], result: GantryCalibration | None = None
+) -> dict[str, Any]:
     """A ``source`` section holding the calibration data: per placement the ids, raw readings
     and reference coordinates (mm), plus the fitted placement and residuals if ``result`` is
     given."""
     items: list[dict[str, Any]] = []
     for k, p in enumerate(placements):
-        item: dict[str, Any] = {"ids": list(p.ids), "raw_mm": p.raw_mm.tolist(),
-                                "reference_mm": p.reference_mm.tolist()}
+        item: dict[str, Any] = {
+            "ids": list(p.ids),
+            "raw_mm": p.raw_mm.tolist(),
+            "reference_mm": p.reference_mm.tolist(),
+        }
         if result is not None and k < len(result.placements):
             tf = result.placements[k]
-            item["placement"] = {"rotation": tf.rotation.tolist(),
-                                 "translation_mm": tf.translation_mm.tolist()}
+            item["placement"] = {
+                "rotation": tf.rotation.tolist(),
+                "translation_mm": tf.translation_mm.tolist(),
+            }
         items.append(item)
     return {"placements": items}
 
 
-def calibration_from_result(result: GantryCalibration, name: str,
-                            source: Mapping[str, Any] | Sequence[Placement],
-                            *, created_at: str | None = None) -> Calibration:
+def calibration_from_result(
+    result: GantryCalibration,
+    name: str,
+    source: Mapping[str, Any] | Sequence[Placement],
+    *,
+    created_at: str | None = None,
+) -> Calibration:
     """A :class:`Calibration` from a :class:`GantryCalibration`.
 
     ``source``: a mapping describing the data (stored as is), or the placements themselves
@@ -436,11 +512,18 @@ def calibration_from_result(result: GantryCalibration, name: str,
     src.setdefault("rms_after_mm", result.rms_after_mm)
     cov = np.array(result.covariance, dtype=float)
     cal = Calibration(
-        name=name, created_at=created_at or utc_now_iso(), gantry=result.parameters,
-        covariance=cov, standard_uncertainty=dict(result.standard_uncertainty),
-        sensor_noise_mm=result.sensor_noise_mm, method=result.method, source=src,
-        fixed=tuple(result.fixed), unidentifiable=tuple(result.unidentifiable),
-        condition_number=_finite_or_none(result.condition_number), rank=int(result.rank),
+        name=name,
+        created_at=created_at or utc_now_iso(),
+        gantry=result.parameters,
+        covariance=cov,
+        standard_uncertainty=dict(result.standard_uncertainty),
+        sensor_noise_mm=result.sensor_noise_mm,
+        method=result.method,
+        source=src,
+        fixed=tuple(result.fixed),
+        unidentifiable=tuple(result.unidentifiable),
+        condition_number=_finite_or_none(result.condition_number),
+        rank=int(result.rank),
     )
     return _with_checksum(cal)
 

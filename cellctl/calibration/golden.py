@@ -84,8 +84,9 @@ class Placement:
         raw = _points(self.raw_mm, "raw_mm")
         ref = _points(self.reference_mm, "reference_mm")
         if raw.shape != ref.shape:
-            raise CalibrationError(f"raw_mm {raw.shape} and reference_mm {ref.shape} must have "
-                                   "the same shape")
+            raise CalibrationError(
+                f"raw_mm {raw.shape} and reference_mm {ref.shape} must have the same shape"
+            )
         if len(ids) != raw.shape[0]:
             raise CalibrationError(f"{len(ids)} ids for {raw.shape[0]} points")
         dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -96,8 +97,9 @@ class Placement:
         centred = ref - ref.mean(axis=0)
         sv = np.linalg.svd(centred, compute_uv=False)
         if sv[1] <= 1e-9 * max(sv[0], 1.0):
-            raise CalibrationError("the reference points are collinear: their placement is "
-                                   "undetermined")
+            raise CalibrationError(
+                "the reference points are collinear: their placement is undetermined"
+            )
         raw.setflags(write=False)
         ref.setflags(write=False)
         object.__setattr__(self, "ids", ids)
@@ -105,8 +107,9 @@ class Placement:
         object.__setattr__(self, "reference_mm", ref)
 
     @classmethod
-    def from_points(cls, raw: Mapping[str, ArrayLike], reference: Mapping[str, ArrayLike]
-                    ) -> Placement:
+    def from_points(
+        cls, raw: Mapping[str, ArrayLike], reference: Mapping[str, ArrayLike]
+    ) -> Placement:
         """Match raw readings and reference coordinates by id (the order of ``raw``).
 
         Every raw id needs a reference; reference ids without a reading are ignored (an
@@ -116,8 +119,11 @@ class Placement:
         if missing:
             raise CalibrationError(f"no reference coordinates for point(s) {missing}")
         ids = tuple(raw)
-        return cls(ids, np.array([raw[i] for i in ids], dtype=float).reshape(-1, 3),
-                   np.array([reference[i] for i in ids], dtype=float).reshape(-1, 3))
+        return cls(
+            ids,
+            np.array([raw[i] for i in ids], dtype=float).reshape(-1, 3),
+            np.array([reference[i] for i in ids], dtype=float).reshape(-1, 3),
+        )
 
     @property
     def n_points(self) -> int:
@@ -211,19 +217,23 @@ def _rms(res: FloatArray) -> float:
 def _skew(v: FloatArray) -> FloatArray:
     """(..., 3) -> (..., 3, 3) cross-product matrices, skew(a) @ b = a x b."""
     z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
-        np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
-        np.stack([-v[..., 1], v[..., 0], z], axis=-1),
-    ], axis=-2)
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
+            np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
+            np.stack([-v[..., 1], v[..., 0], z], axis=-1),
+        ],
+        axis=-2,
+    )
 
 
 def _check_names(names: Iterable[str], what: str) -> tuple[str, ...]:
     out = tuple(names)
     unknown = [n for n in out if n not in PARAMETER_NAMES]
     if unknown:
-        raise CalibrationError(f"unknown gantry parameter(s) in {what}: {unknown}; known: "
-                               f"{', '.join(PARAMETER_NAMES)}")
+        raise CalibrationError(
+            f"unknown gantry parameter(s) in {what}: {unknown}; known: {', '.join(PARAMETER_NAMES)}"
+        )
     return out
 
 
@@ -244,8 +254,9 @@ def _compensate_safe(raw: FloatArray, vec: FloatArray, l0_mm: float) -> FloatArr
         raise CalibrationError(f"gantry parameters left the valid range: {exc}") from exc
 
 
-def _gantry_columns(raw: FloatArray, vec: FloatArray, l0_mm: float, idx: Sequence[int]
-                    ) -> FloatArray:
+def _gantry_columns(
+    raw: FloatArray, vec: FloatArray, l0_mm: float, idx: Sequence[int]
+) -> FloatArray:
     """d(compensated)/d(parameter / typical) by central differences, shape (N, 3, len(idx))."""
     steps = np.zeros((2 * len(idx), N_PARAMETERS))
     for j, i in enumerate(idx):
@@ -256,9 +267,13 @@ def _gantry_columns(raw: FloatArray, vec: FloatArray, l0_mm: float, idx: Sequenc
     return np.asarray(np.moveaxis(diff, 0, -1), dtype=np.float64)
 
 
-def _local_jacobian(placements: Sequence[Placement], vec: FloatArray, l0_mm: float,
-                    transforms: Sequence[RigidTransform], idx: Sequence[int]
-                    ) -> tuple[FloatArray, FloatArray]:
+def _local_jacobian(
+    placements: Sequence[Placement],
+    vec: FloatArray,
+    l0_mm: float,
+    transforms: Sequence[RigidTransform],
+    idx: Sequence[int],
+) -> tuple[FloatArray, FloatArray]:
     """Scaled Jacobian blocks of the placed residuals: gantry (M, len(idx)), placement (M, 6K).
 
     Placement columns use the local perturbation ``Rot(e) (q - m) + m + t`` about each
@@ -271,13 +286,13 @@ def _local_jacobian(placements: Sequence[Placement], vec: FloatArray, l0_mm: flo
     for k, (pl, tf) in enumerate(zip(placements, transforms, strict=True)):
         n = pl.n_points
         cols = _gantry_columns(pl.raw_mm, vec, l0_mm, idx)  # (N, 3, P)
-        g[row:row + 3 * n] = np.einsum("ij,njp->nip", tf.rotation, cols).reshape(3 * n, -1)
+        g[row : row + 3 * n] = np.einsum("ij,njp->nip", tf.rotation, cols).reshape(3 * n, -1)
         placed = tf.apply(compensate_array(pl.raw_mm, vec, l0_mm))
         lever = placed - pl.reference_mm.mean(axis=0)
         block = np.zeros((n, 3, 6))
         block[:, :, :3] = -_skew(lever) * _ROT_SCALE
         block[:, :, 3:] = np.eye(3) * _TRANS_SCALE
-        pcols[row:row + 3 * n, 6 * k:6 * k + 6] = block.reshape(3 * n, 6)
+        pcols[row : row + 3 * n, 6 * k : 6 * k + 6] = block.reshape(3 * n, 6)
         row += 3 * n
     return g, pcols
 
@@ -292,7 +307,7 @@ def _analyse(gp: FloatArray, names: tuple[str, ...], rank_rtol: float) -> Identi
         return IdentifiabilityReport((), np.zeros(0), 0, 1.0, 0.0, (), (), {})
     _, s, vt = np.linalg.svd(gp, full_matrices=True)
     s_full = np.zeros(len(names))
-    s_full[:s.size] = s
+    s_full[: s.size] = s
     s_max = float(s_full[0])
     threshold = rank_rtol * s_max
     rank = int(np.count_nonzero(s_full > threshold)) if s_max > 0.0 else 0
@@ -303,12 +318,14 @@ def _analyse(gp: FloatArray, names: tuple[str, ...], rank_rtol: float) -> Identi
     _, _, piv = scipy.linalg.qr(gp, pivoting=True, mode="economic")
     ident = tuple(names[i] for i in sorted(piv[:rank]))
     unident = tuple(names[i] for i in sorted(piv[rank:]))
-    return IdentifiabilityReport(names, s_full, rank, cond, threshold, ident, unident,
-                                 participation)
+    return IdentifiabilityReport(
+        names, s_full, rank, cond, threshold, ident, unident, participation
+    )
 
 
-def _initial_transforms(placements: Sequence[Placement], vec: FloatArray, l0_mm: float
-                        ) -> list[RigidTransform]:
+def _initial_transforms(
+    placements: Sequence[Placement], vec: FloatArray, l0_mm: float
+) -> list[RigidTransform]:
     out = []
     for pl in placements:
         try:
@@ -338,8 +355,7 @@ def identifiability(
     names = PARAMETER_NAMES if candidates is None else _check_names(candidates, "candidates")
     _check_noise(sensor_noise_mm)
     vec = params.as_vector()
-    tfs = list(transforms) if transforms is not None else _initial_transforms(pl, vec,
-                                                                              params.l0_mm)
+    tfs = list(transforms) if transforms is not None else _initial_transforms(pl, vec, params.l0_mm)
     idx = [PARAMETER_NAMES.index(n) for n in names]
     g, pcols = _local_jacobian(pl, vec, params.l0_mm, tfs, idx)
     return _analyse(_project_out(g, pcols) / sensor_noise_mm, names, rank_rtol)
@@ -354,8 +370,14 @@ class _Problem:
     """Residual function over x = [free gantry / typical, (rotvec/1e-3 rad, t/mm) per placement],
     with each placement parametrized relative to its starting transform."""
 
-    def __init__(self, placements: Sequence[Placement], prior: GantryParameters,
-                 free_idx: Sequence[int], start: Sequence[RigidTransform], noise: float):
+    def __init__(
+        self,
+        placements: Sequence[Placement],
+        prior: GantryParameters,
+        free_idx: Sequence[int],
+        start: Sequence[RigidTransform],
+        noise: float,
+    ):
         self.placements = placements
         self.base = prior.as_vector()
         self.l0 = prior.l0_mm
@@ -366,14 +388,14 @@ class _Problem:
 
     def vector(self, x: FloatArray) -> FloatArray:
         v = self.base.copy()
-        v[self.free_idx] += x[:self.free_idx.size] * _TYPICAL[self.free_idx]
+        v[self.free_idx] += x[: self.free_idx.size] * _TYPICAL[self.free_idx]
         return v
 
     def transforms(self, x: FloatArray) -> list[RigidTransform]:
         out = []
         off = self.free_idx.size
         for k, (tf0, m) in enumerate(zip(self.start, self.centroids, strict=True)):
-            d = x[off + 6 * k: off + 6 * k + 6]
+            d = x[off + 6 * k : off + 6 * k + 6]
             r = Rotation.from_rotvec(d[:3] * _ROT_SCALE).as_matrix()
             # Rot(d) about the centroid m, after the starting transform, then a shift.
             rot = r @ tf0.rotation
@@ -425,15 +447,18 @@ def finish_calibration(
     free_idx = [PARAMETER_NAMES.index(n) for n in est]
     g, pcols = _local_jacobian(placements, vec, l0_mm, transforms, free_idx)
     a = np.hstack([g, pcols]) / sensor_noise_mm
-    residuals = np.concatenate([
-        tf.apply(compensate(pl.raw_mm, params)) - pl.reference_mm
-        for pl, tf in zip(placements, transforms, strict=True)
-    ], axis=0)
+    residuals = np.concatenate(
+        [
+            tf.apply(compensate(pl.raw_mm, params)) - pl.reference_mm
+            for pl, tf in zip(placements, transforms, strict=True)
+        ],
+        axis=0,
+    )
     r = residuals.ravel() / sensor_noise_mm
     dof = r.size - a.shape[1]
     s2 = float(r @ r) / dof if dof > 0 else 1.0
     inflate = max(s2, 1.0)
-    cov_scaled = np.linalg.pinv(a.T @ a, hermitian=True)[:len(est), :len(est)] * inflate
+    cov_scaled = np.linalg.pinv(a.T @ a, hermitian=True)[: len(est), : len(est)] * inflate
     cov = np.zeros((N_PARAMETERS, N_PARAMETERS))
     scale = _TYPICAL[free_idx]
     block = cov_scaled * np.outer(scale, scale)
@@ -450,12 +475,23 @@ def finish_calibration(
     }
     before = _residuals_before(placements, l0_mm)
     return GantryCalibration(
-        parameters=params, covariance=cov, standard_uncertainty=unc, correlation=corr,
-        condition_number=report.condition_number, rank=report.rank, free=free, fixed=fixed,
-        unidentifiable=report.unidentifiable, residuals_before_mm=before,
-        residuals_after_mm=residuals, placements=tuple(transforms), method=method,
-        sensor_noise_mm=float(sensor_noise_mm), identifiability=report,
-        residual_scale=float(np.sqrt(s2)), free_condition_number=float(np.linalg.cond(a)),
+        parameters=params,
+        covariance=cov,
+        standard_uncertainty=unc,
+        correlation=corr,
+        condition_number=report.condition_number,
+        rank=report.rank,
+        free=free,
+        fixed=fixed,
+        unidentifiable=report.unidentifiable,
+        residuals_before_mm=before,
+        residuals_after_mm=residuals,
+        placements=tuple(transforms),
+        method=method,
+        sensor_noise_mm=float(sensor_noise_mm),
+        identifiability=report,
+        residual_scale=float(np.sqrt(s2)),
+        free_condition_number=float(np.linalg.cond(a)),
     )
 
 
@@ -485,30 +521,51 @@ def calibrate_gantry(
     candidates = tuple(n for n in PARAMETER_NAMES if n not in user_fixed)
     # What the data can identify hardly depends on the parameter values: decide at the prior,
     # solve with the rest, then confirm at the solution (and fix more if needed).
-    first = identifiability(pl, prior, candidates=candidates, sensor_noise_mm=sensor_noise_mm,
-                            rank_rtol=rank_rtol)
+    first = identifiability(
+        pl, prior, candidates=candidates, sensor_noise_mm=sensor_noise_mm, rank_rtol=rank_rtol
+    )
     _refuse_unless(auto_fix, first, len(candidates))
     free = tuple(n for n in candidates if n not in first.unidentifiable)
     for _ in range(N_PARAMETERS + 1):
         transforms = _initial_transforms(pl, prior.as_vector(), prior.l0_mm)
         vec, transforms = _solve(pl, prior, free, transforms, sensor_noise_mm)
         solved = GantryParameters.from_vector(vec, prior.l0_mm)
-        check = identifiability(pl, solved, candidates=free, sensor_noise_mm=sensor_noise_mm,
-                                rank_rtol=rank_rtol, transforms=transforms)
+        check = identifiability(
+            pl,
+            solved,
+            candidates=free,
+            sensor_noise_mm=sensor_noise_mm,
+            rank_rtol=rank_rtol,
+            transforms=transforms,
+        )
         if check.rank == len(free):
             break
         _refuse_unless(auto_fix, check, len(free))
         free = tuple(n for n in free if n not in check.unidentifiable)
-    final = identifiability(pl, solved, candidates=candidates, sensor_noise_mm=sensor_noise_mm,
-                            rank_rtol=rank_rtol, transforms=transforms)
+    final = identifiability(
+        pl,
+        solved,
+        candidates=candidates,
+        sensor_noise_mm=sensor_noise_mm,
+        rank_rtol=rank_rtol,
+        transforms=transforms,
+    )
     unident = tuple(n for n in candidates if n not in free)
     if final.rank == len(free):
         # Among equivalent choices (e.g. h_z or cos_psi_y) name the ones actually fixed.
         final = replace(final, identifiable=free, unidentifiable=unident)
     all_fixed = tuple(n for n in PARAMETER_NAMES if n not in free)
-    return finish_calibration(pl, vec, prior.l0_mm, transforms, free=free, fixed=all_fixed,
-                              report=final, sensor_noise_mm=sensor_noise_mm,
-                              method="least-squares")
+    return finish_calibration(
+        pl,
+        vec,
+        prior.l0_mm,
+        transforms,
+        free=free,
+        fixed=all_fixed,
+        report=final,
+        sensor_noise_mm=sensor_noise_mm,
+        method="least-squares",
+    )
 
 
 def _refuse_unless(auto_fix: bool, report: IdentifiabilityReport, n: int) -> None:
@@ -521,9 +578,13 @@ def _refuse_unless(auto_fix: bool, report: IdentifiabilityReport, n: int) -> Non
         )
 
 
-def _solve(placements: Sequence[Placement], prior: GantryParameters, free: tuple[str, ...],
-           start: Sequence[RigidTransform], noise: float
-           ) -> tuple[FloatArray, list[RigidTransform]]:
+def _solve(
+    placements: Sequence[Placement],
+    prior: GantryParameters,
+    free: tuple[str, ...],
+    start: Sequence[RigidTransform],
+    noise: float,
+) -> tuple[FloatArray, list[RigidTransform]]:
     free_idx = [PARAMETER_NAMES.index(n) for n in free]
     n_unknown = len(free_idx) + 6 * len(placements)
     n_res = 3 * sum(p.n_points for p in placements)
@@ -536,8 +597,17 @@ def _solve(placements: Sequence[Placement], prior: GantryParameters, free: tuple
     problem = _Problem(placements, prior, free_idx, start, noise)
     x0 = np.zeros(n_unknown)
     try:
-        sol = least_squares(problem, x0, jac="3-point", method="trf", x_scale=1.0,
-                            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+        sol = least_squares(
+            problem,
+            x0,
+            jac="3-point",
+            method="trf",
+            x_scale=1.0,
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=200,
+        )
     except CellctlError as exc:
         raise CalibrationError(f"calibration failed: {exc}") from exc
     if not np.all(np.isfinite(sol.x)) or sol.status < 0:

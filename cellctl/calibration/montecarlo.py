@@ -47,8 +47,9 @@ DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
 simulator's realistic errors. The others stay at the prior."""
 
 
-def _check_bounds(bounds: Mapping[str, tuple[float, float]]
-                  ) -> tuple[list[int], FloatArray, FloatArray]:
+def _check_bounds(
+    bounds: Mapping[str, tuple[float, float]],
+) -> tuple[list[int], FloatArray, FloatArray]:
     if not bounds:
         raise CalibrationError("Monte Carlo bounds are empty: nothing to search")
     unknown = [n for n in bounds if n not in PARAMETER_NAMES]
@@ -120,10 +121,25 @@ def calibrate_gantry_monte_carlo(
     searched = tuple(PARAMETER_NAMES[i] for i in idx)
     best = GantryParameters.from_vector(best_vec, prior.l0_mm)
     transforms = _initial_transforms(pl, best_vec, prior.l0_mm)
-    report = identifiability(pl, best, candidates=searched, sensor_noise_mm=sensor_noise_mm,
-                             rank_rtol=rank_rtol, transforms=transforms)
+    report = identifiability(
+        pl,
+        best,
+        candidates=searched,
+        sensor_noise_mm=sensor_noise_mm,
+        rank_rtol=rank_rtol,
+        transforms=transforms,
+    )
     estimated = tuple(n for n in searched if n not in report.unidentifiable)
     fixed = tuple(n for n in PARAMETER_NAMES if n not in searched)
-    return finish_calibration(pl, best_vec, prior.l0_mm, transforms, free=searched,
-                              fixed=fixed, report=report, sensor_noise_mm=sensor_noise_mm,
-                              method="monte-carlo", estimated=estimated)
+    return finish_calibration(
+        pl,
+        best_vec,
+        prior.l0_mm,
+        transforms,
+        free=searched,
+        fixed=fixed,
+        report=report,
+        sensor_noise_mm=sensor_noise_mm,
+        method="monte-carlo",
+        estimated=estimated,
+    )

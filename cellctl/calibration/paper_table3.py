@@ -26,8 +26,10 @@ CREATED_AT = "2026-12-13T00:00:00Z"
 ASSUMED_SENSOR_NOISE_MM = 0.02
 """The paper states no sensor noise; this is an assumption (the default of calibrate_gantry)."""
 
-CITATION = ("Dunin Barkovski, Samuel, Yang: Compensation of Installation Errors in a Laser "
-            "Vision System and Dimensional Inspection of Automobile Chassis, Table 3")
+CITATION = (
+    "Dunin Barkovski, Samuel, Yang: Compensation of Installation Errors in a Laser "
+    "Vision System and Dimensional Inspection of Automobile Chassis, Table 3"
+)
 
 NOTES: tuple[str, ...] = (
     "Ball-screw row of Table 3 is scrambled in the text; the printed order 1.000232, 0.999656, "
@@ -53,8 +55,9 @@ NOTES: tuple[str, ...] = (
 
 
 def _read_table3() -> dict[str, list[float]]:
-    text = (resources.files("cellctl") / "data" / "paper" / "table3_parameters.csv"
-            ).read_text(encoding="utf-8")
+    text = (resources.files("cellctl") / "data" / "paper" / "table3_parameters.csv").read_text(
+        encoding="utf-8"
+    )
     rows: dict[str, list[float]] = {}
     for rec in csv.DictReader(io.StringIO(text)):
         values = [rec["x"], rec["y"], rec["z"]]
@@ -62,21 +65,31 @@ def _read_table3() -> dict[str, list[float]]:
             # The fourth printed value sits in the note column ("0.999828 (fourth value; ...)").
             values.append(rec["note"].split()[0])
         rows[rec["parameter"]] = [float(v) for v in values if v not in ("", None)]
-    for key, n in (("h_mm", 3), ("theta_deg", 3), ("psi_deg", 3), ("s_mm", 2),
-                   ("ball_screw_printed_order", 4)):
+    for key, n in (
+        ("h_mm", 3),
+        ("theta_deg", 3),
+        ("psi_deg", 3),
+        ("s_mm", 2),
+        ("ball_screw_printed_order", 4),
+    ):
         if len(rows.get(key, [])) != n:
             raise CalibrationError(f"table3_parameters.csv: row {key!r} needs {n} values")
     return rows
 
 
 def _table2() -> list[dict[str, object]]:
-    text = (resources.files("cellctl") / "data" / "paper" / "table2_golden.csv"
-            ).read_text(encoding="utf-8")
+    text = (resources.files("cellctl") / "data" / "paper" / "table2_golden.csv").read_text(
+        encoding="utf-8"
+    )
     out: list[dict[str, object]] = []
     for rec in csv.DictReader(io.StringIO(text)):
-        out.append({"id": rec["feature"],
-                    "cmm_mm": [float(rec[f"cmm_{a}"]) for a in "xyz"],
-                    "laser_after_transformation_mm": [float(rec[f"laser_{a}"]) for a in "xyz"]})
+        out.append(
+            {
+                "id": rec["feature"],
+                "cmm_mm": [float(rec[f"cmm_{a}"]) for a in "xyz"],
+                "laser_after_transformation_mm": [float(rec[f"laser_{a}"]) for a in "xyz"],
+            }
+        )
     return out
 
 
@@ -84,7 +97,11 @@ def paper_parameters() -> GantryParameters:
     """Table 3 as :class:`GantryParameters` (interpretations in :data:`NOTES`)."""
     t = _read_table3()
     return GantryParameters.from_paper_angles(
-        t["h_mm"], t["theta_deg"][:2], t["psi_deg"][:2], t["s_mm"][0], t["s_mm"][1],
+        t["h_mm"],
+        t["theta_deg"][:2],
+        t["psi_deg"][:2],
+        t["s_mm"][0],
+        t["s_mm"][1],
         t["ball_screw_printed_order"],
     )
 
@@ -95,10 +112,14 @@ def build() -> Calibration:
     params = paper_parameters()
     source = {
         "paper": CITATION,
-        "table3_printed": {"h_mm": t["h_mm"], "theta_deg": t["theta_deg"],
-                           "psi_deg": t["psi_deg"], "s_y_mm": t["s_mm"][0],
-                           "s_z_mm": t["s_mm"][1],
-                           "ball_screw_printed_order": t["ball_screw_printed_order"]},
+        "table3_printed": {
+            "h_mm": t["h_mm"],
+            "theta_deg": t["theta_deg"],
+            "psi_deg": t["psi_deg"],
+            "s_y_mm": t["s_mm"][0],
+            "s_z_mm": t["s_mm"][1],
+            "ball_screw_printed_order": t["ball_screw_printed_order"],
+        },
         "golden_sample_table2": _table2(),
         "placements": [],
         "residuals_before_mm": None,
@@ -106,10 +127,14 @@ def build() -> Calibration:
         "notes": list(NOTES),
     }
     cal = Calibration(
-        name=NAME, created_at=CREATED_AT, gantry=params, covariance=None,
+        name=NAME,
+        created_at=CREATED_AT,
+        gantry=params,
+        covariance=None,
         standard_uncertainty=dict.fromkeys(PARAMETER_NAMES),
         sensor_noise_mm=ASSUMED_SENSOR_NOISE_MM,
-        method="paper-monte-carlo", source=source,
+        method="paper-monte-carlo",
+        source=source,
     )
     return _with_checksum(cal)
 

@@ -87,7 +87,8 @@ def format_bench_report(report: Mapping[str, Any]) -> str:
         f"{report['monte_carlo_samples']} Monte Carlo samples",
     ]
     titles = {
-        "with_uncertainty": "uncertainty included", "without_uncertainty": "uncertainty excluded",
+        "with_uncertainty": "uncertainty included",
+        "without_uncertainty": "uncertainty excluded",
     }
     for mode, title in titles.items():
         entries: Mapping[str, Mapping[str, float | None]] = report[mode]

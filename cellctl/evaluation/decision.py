@@ -39,7 +39,6 @@ STATUSES: tuple[str, ...] = get_args(Status)
 UNCERTAIN_POLICIES: tuple[str, ...] = get_args(UncertainPolicy)
 
 
-
 class DecisionPolicyError(CellctlError, ValueError):
     """An unknown uncertain-policy name."""
 
@@ -49,7 +48,9 @@ _OK, _OUT, _UNCERTAIN = 0, 1, 2
 
 
 def classify(
-    deviation_mm: ArrayLike, tolerance_mm: ArrayLike, uncertainty_mm: ArrayLike,
+    deviation_mm: ArrayLike,
+    tolerance_mm: ArrayLike,
+    uncertainty_mm: ArrayLike,
 ) -> NDArray[np.str_]:
     """Status of each characteristic (arrays broadcast; any shape). Returns an array of
     ``"ok"`` / ``"out"`` / ``"uncertain"`` strings of the broadcast shape."""
@@ -57,7 +58,9 @@ def classify(
 
 
 def _classify_codes(
-    deviation_mm: ArrayLike, tolerance_mm: ArrayLike, uncertainty_mm: ArrayLike,
+    deviation_mm: ArrayLike,
+    tolerance_mm: ArrayLike,
+    uncertainty_mm: ArrayLike,
 ) -> NDArray[np.intp]:
     d, t, u = np.broadcast_arrays(
         np.asarray(deviation_mm, dtype=np.float64),
@@ -93,18 +96,20 @@ class PartDecision:
     """The part decision with the statuses it was derived from and the reasons for a reject."""
 
     decision: Decision
-    characteristic_status: NDArray[np.str_]   # (F, 3)
-    feature_status: tuple[Status, ...]         # (F,)
+    characteristic_status: NDArray[np.str_]  # (F, 3)
+    feature_status: tuple[Status, ...]  # (F,)
     policy: UncertainPolicy
     all_finite: bool
     complete: bool
     reasons: tuple[str, ...]
-    blockers: tuple[str, ...] = ()            # conditions that forbid accept (e.g. no convergence)
+    blockers: tuple[str, ...] = ()  # conditions that forbid accept (e.g. no convergence)
 
     def __post_init__(self) -> None:
         # The structural guarantee: no instance can say accept with anything unproven.
         if self.decision == "accept" and not (
-            self.all_finite and self.complete and not self.blockers
+            self.all_finite
+            and self.complete
+            and not self.blockers
             and "out" not in self.feature_status
             and (self.policy == "accept" or all(s == "ok" for s in self.feature_status))
         ):
@@ -144,8 +149,10 @@ def decide_part(
     reasons: list[str] = list(blockers)
 
     shapes_ok = d.ndim == 2 and d.shape[1:] == (3,) and t.shape == d.shape and u.shape == d.shape
-    complete = shapes_ok and d.shape[0] > 0 and (
-        expected_features is None or d.shape[0] == expected_features
+    complete = (
+        shapes_ok
+        and d.shape[0] > 0
+        and (expected_features is None or d.shape[0] == expected_features)
     )
     if not complete:
         reasons.append(
@@ -161,8 +168,11 @@ def decide_part(
         all_finite = False
     statuses = _STATUS_ARRAY[codes]
     per_feature = tuple(feature_status(row) for row in statuses)
-    ids = list(feature_ids) if feature_ids is not None and len(feature_ids) == len(per_feature) \
+    ids = (
+        list(feature_ids)
+        if feature_ids is not None and len(feature_ids) == len(per_feature)
         else [f"#{i + 1}" for i in range(len(per_feature))]
+    )
 
     blocking = list(blockers)
     if shapes_ok:
@@ -172,14 +182,18 @@ def decide_part(
             rows = sorted({int(i) for i in np.argwhere(negative)[:, 0]})
             blocking.append(
                 "negative tolerance or uncertainty for "
-                + ", ".join(f"#{i + 1}" if feature_ids is None or len(feature_ids) <= i
-                            else str(feature_ids[i]) for i in rows)
+                + ", ".join(
+                    f"#{i + 1}"
+                    if feature_ids is None or len(feature_ids) <= i
+                    else str(feature_ids[i])
+                    for i in rows
+                )
             )
             reasons.append(blocking[-1])
     if shapes_ok and not all_finite:
-        bad = sorted({ids[i] for i in np.argwhere(
-            ~(np.isfinite(d) & np.isfinite(t) & np.isfinite(u))
-        )[:, 0]})
+        bad = sorted(
+            {ids[i] for i in np.argwhere(~(np.isfinite(d) & np.isfinite(t) & np.isfinite(u)))[:, 0]}
+        )
         reasons.append(f"non-finite values for {', '.join(bad)}")
     for fid, status, row in zip(ids, per_feature, statuses, strict=True):
         axes = "".join(axis for axis, s in zip("xyz", row, strict=True) if s == status)
@@ -189,12 +203,18 @@ def decide_part(
             reasons.append(f"{fid} uncertain ({axes}), policy reject")
 
     accept = (
-        complete and all_finite and not blocking
+        complete
+        and all_finite
+        and not blocking
         and all(s == "ok" or (s == "uncertain" and pol == "accept") for s in per_feature)
     )
     return PartDecision(
         decision="accept" if accept else "reject",
-        characteristic_status=statuses, feature_status=per_feature, policy=pol,
-        all_finite=all_finite, complete=complete, reasons=tuple(reasons),
+        characteristic_status=statuses,
+        feature_status=per_feature,
+        policy=pol,
+        all_finite=all_finite,
+        complete=complete,
+        reasons=tuple(reasons),
         blockers=tuple(blocking),
     )

@@ -55,7 +55,7 @@ class FeatureResult:
     measured_mm: FloatArray
     deviation_mm: FloatArray
     tolerance_mm: FloatArray
-    uncertainty_mm: FloatArray          # expanded, k = coverage factor
+    uncertainty_mm: FloatArray  # expanded, k = coverage factor
     axis_status: tuple[Status, Status, Status]
     status: Status
 
@@ -90,9 +90,9 @@ class EvaluationResult:
     calibration_name: str | None
     calibration_checksum: str | None
     uncertain_policy: str
-    uncertainty: UncertaintyResult | None     # None when U was not evaluated (U = 0 then)
-    compensated_mm: FloatArray                # (N, 3) cell frame, program.measurement_ids order
-    design_frame_mm: FloatArray               # (N, 3) readings transformed into the design frame
+    uncertainty: UncertaintyResult | None  # None when U was not evaluated (U = 0 then)
+    compensated_mm: FloatArray  # (N, 3) cell frame, program.measurement_ids order
+    design_frame_mm: FloatArray  # (N, 3) readings transformed into the design frame
 
     @property
     def accepted(self) -> bool:
@@ -134,7 +134,9 @@ class EvaluationResult:
                 "source": self.program.source,
                 "sha256": self.program.sha256,
             },
-            "calibration": None if self.calibration_name is None else {
+            "calibration": None
+            if self.calibration_name is None
+            else {
                 "name": self.calibration_name,
                 "checksum": self.calibration_checksum,
             },
@@ -227,10 +229,12 @@ def evaluate_part(
     if monte_carlo:
         noise = sensor_noise_mm
         if noise is None:
-            noise = calibration.sensor_noise_mm if calibration is not None \
-                else DEFAULT_SENSOR_NOISE_MM
+            noise = (
+                calibration.sensor_noise_mm if calibration is not None else DEFAULT_SENSOR_NOISE_MM
+            )
         uncertainty = monte_carlo_uncertainty(
-            measurements, program,
+            measurements,
+            program,
             calibration.gantry if calibration is not None else None,
             calibration.covariance if calibration is not None else None,
             sensor_noise_mm=noise,
@@ -246,13 +250,22 @@ def evaluate_part(
 
     blockers = [] if fit.converged else [f"the {fit.method} fit did not converge"]
     part = decide_part(
-        deviation, tolerance, expanded, policy=policy,
-        feature_ids=[f.id for f in program.features], blockers=blockers,
+        deviation,
+        tolerance,
+        expanded,
+        policy=policy,
+        feature_ids=[f.id for f in program.features],
+        blockers=blockers,
     )
     features = tuple(
         FeatureResult(
-            id=f.id, kind=f.kind, nominal_mm=nominal[i], measured_mm=measured[i],
-            deviation_mm=deviation[i], tolerance_mm=tolerance[i], uncertainty_mm=expanded[i],
+            id=f.id,
+            kind=f.kind,
+            nominal_mm=nominal[i],
+            measured_mm=measured[i],
+            deviation_mm=deviation[i],
+            tolerance_mm=tolerance[i],
+            uncertainty_mm=expanded[i],
             axis_status=(
                 _status(part.characteristic_status[i, 0]),
                 _status(part.characteristic_status[i, 1]),
@@ -263,11 +276,16 @@ def evaluate_part(
         for i, f in enumerate(program.features)
     )
     return EvaluationResult(
-        decision=part, fit=fit, features=features, program=program,
+        decision=part,
+        fit=fit,
+        features=features,
+        program=program,
         calibration_name=calibration.name if calibration is not None else None,
         calibration_checksum=calibration.checksum if calibration is not None else None,
-        uncertain_policy=policy, uncertainty=uncertainty,
-        compensated_mm=cell, design_frame_mm=design,
+        uncertain_policy=policy,
+        uncertainty=uncertainty,
+        compensated_mm=cell,
+        design_frame_mm=design,
     )
 
 

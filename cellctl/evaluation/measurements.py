@@ -84,14 +84,16 @@ def parse_point_csv_text(
                 if tuple(cells) != HEADER:
                     raise error_cls(
                         f"header must be exactly 'feature,x,y,z', got {','.join(row)!r}",
-                        path=source, line=line,
+                        path=source,
+                        line=line,
                     )
                 header_seen = True
                 continue
             if len(cells) != 4:
                 raise error_cls(
                     f"expected 4 columns (feature,x,y,z), got {len(cells)}",
-                    path=source, line=line,
+                    path=source,
+                    line=line,
                 )
             feature = cells[0]
             if not feature:
@@ -101,12 +103,14 @@ def parse_point_csv_text(
             if allowed is not None and feature not in allowed:
                 raise error_cls(
                     f"unknown feature id {feature!r} (expected one of {', '.join(required_ids)})",
-                    path=source, line=line,
+                    path=source,
+                    line=line,
                 )
             if feature in points:
                 raise error_cls(
                     f"duplicate feature id {feature!r} (first on line {first_line[feature]})",
-                    path=source, line=line,
+                    path=source,
+                    line=line,
                 )
             coordinates = [
                 _parse_coordinate(cell, axis, feature, source, line, error_cls)
@@ -124,13 +128,18 @@ def parse_point_csv_text(
         raise error_cls(
             f"missing feature{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
             "(end of file reached)",
-            path=source, line=reader.line_num,
+            path=source,
+            line=reader.line_num,
         )
     return points
 
 
 def _parse_coordinate(
-    cell: str, axis: str, feature: str, source: str, line: int,
+    cell: str,
+    axis: str,
+    feature: str,
+    source: str,
+    line: int,
     error_cls: type[InputFileError],
 ) -> float:
     if not _NUMBER.fullmatch(cell):
@@ -138,12 +147,16 @@ def _parse_coordinate(
         lowered = cell.lower().lstrip("+-")
         kind = "not a finite number" if lowered in {"nan", "inf", "infinity"} else "not a number"
         raise error_cls(
-            f"{feature} {axis} = {shown!r} is {kind}", path=source, line=line,
+            f"{feature} {axis} = {shown!r} is {kind}",
+            path=source,
+            line=line,
         )
     value = float(cell)
     if not math.isfinite(value):  # e.g. 1e999 overflows to inf
         raise error_cls(
-            f"{feature} {axis} = {cell!r} is not a finite number", path=source, line=line,
+            f"{feature} {axis} = {cell!r} is not a finite number",
+            path=source,
+            line=line,
         )
     return value
 
@@ -161,7 +174,8 @@ def _read_text(path: str | Path, error_cls: type[InputFileError]) -> str:
 
 
 def read_measurements(
-    path: str | Path, ids: Sequence[str] = MEASUREMENT_IDS,
+    path: str | Path,
+    ids: Sequence[str] = MEASUREMENT_IDS,
 ) -> Points:
     """Read a measurement file: exactly the ids ``ids`` (default: the front-chassis set).
 
@@ -200,7 +214,8 @@ def format_point_csv(points: Mapping[str, Sequence[float] | NDArray[np.float64]]
 
 
 def write_point_csv(
-    path: str | Path, points: Mapping[str, Sequence[float] | NDArray[np.float64]],
+    path: str | Path,
+    points: Mapping[str, Sequence[float] | NDArray[np.float64]],
 ) -> None:
     """Write points to ``path`` in the contract format."""
     Path(path).write_text(format_point_csv(points), encoding="utf-8")

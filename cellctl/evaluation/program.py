@@ -83,8 +83,8 @@ class GantryPose:
 class LowerArmPose:
     """One of the three positions the SCARA presents a lower arm in."""
 
-    id: str                      # id of the reading in the measurement file, e.g. "P5.1"
-    scara_pose: str              # named SCARA pose
+    id: str  # id of the reading in the measurement file, e.g. "P5.1"
+    scara_pose: str  # named SCARA pose
     gantry_pose: GantryPose | None
 
 
@@ -96,9 +96,9 @@ class FeatureSpec:
     kind: FeatureKind
     nominal_mm: NDArray[np.float64]
     tolerance_mm: NDArray[np.float64]
-    gantry_pose: GantryPose | None = None        # flange points
-    poses: tuple[LowerArmPose, ...] = ()         # lower-arm points: exactly three
-    plane_z_mm: float | None = None              # lower-arm points
+    gantry_pose: GantryPose | None = None  # flange points
+    poses: tuple[LowerArmPose, ...] = ()  # lower-arm points: exactly three
+    plane_z_mm: float | None = None  # lower-arm points
 
     @property
     def measurement_ids(self) -> tuple[str, ...]:
@@ -128,8 +128,8 @@ class PartProgram:
     features: tuple[FeatureSpec, ...]
     defaults: ProgramDefaults = field(default_factory=ProgramDefaults)
     description: str = ""
-    source: str = ""             # path or "bundled:<name>"
-    sha256: str = ""             # of the TOML bytes, so a result names the exact program
+    source: str = ""  # path or "bundled:<name>"
+    sha256: str = ""  # of the TOML bytes, so a result names the exact program
 
     @property
     def flange_features(self) -> tuple[FeatureSpec, ...]:
@@ -169,7 +169,8 @@ def load_program(path_or_name: str | Path = BUNDLED_PROGRAM) -> PartProgram:
     text_path = str(path_or_name)
     is_name = (
         isinstance(path_or_name, str)
-        and "/" not in text_path and "\\" not in text_path
+        and "/" not in text_path
+        and "\\" not in text_path
         and not text_path.endswith(".toml")
         and not Path(text_path).exists()
     )
@@ -187,7 +188,8 @@ def load_program(path_or_name: str | Path = BUNDLED_PROGRAM) -> PartProgram:
             data = Path(path_or_name).read_bytes()
         except OSError as exc:
             raise PartProgramError(
-                f"cannot read file: {exc.strerror or exc}", path=text_path,
+                f"cannot read file: {exc.strerror or exc}",
+                path=text_path,
             ) from exc
         source = text_path
     return parse_program(data, source)
@@ -207,14 +209,19 @@ def parse_program(data: bytes, source: str) -> PartProgram:
     except tomllib.TOMLDecodeError as exc:
         match = _TOML_LINE.search(str(exc))
         raise PartProgramError(
-            f"not valid TOML: {exc}", path=source,
+            f"not valid TOML: {exc}",
+            path=source,
             line=int(match.group(1)) if match else None,
         ) from exc
     validator = _Validator(text, source)
     program = validator.program(doc)
     return PartProgram(
-        name=program.name, version=program.version, features=program.features,
-        defaults=program.defaults, description=program.description, source=source,
+        name=program.name,
+        version=program.version,
+        features=program.features,
+        defaults=program.defaults,
+        description=program.description,
+        source=source,
         sha256=hashlib.sha256(data).hexdigest(),
     )
 
@@ -240,16 +247,16 @@ class _Validator:
 
     def fail(self, path: KeyPath, message: str) -> PartProgramError:
         return PartProgramError(
-            f"{_key_text(path)}: {message}", path=self.source, line=self.locate(path),
+            f"{_key_text(path)}: {message}",
+            path=self.source,
+            line=self.locate(path),
         )
 
     def locate(self, path: KeyPath) -> int | None:
         """Best-effort line of ``path`` in the usual layout (one ``[[features]]`` block each)."""
         want: list[tuple[str, int]] = []
         i = 0
-        while (
-            i + 1 < len(path) and path[i] in _ARRAY_TABLES and isinstance(path[i + 1], int)
-        ):
+        while i + 1 < len(path) and path[i] in _ARRAY_TABLES and isinstance(path[i + 1], int):
             want.append((str(path[i]), int(path[i + 1])))
             i += 2
         rest = [p for p in path[i:] if isinstance(p, str)]
@@ -284,8 +291,10 @@ class _Validator:
                     if key is None:
                         return number
                 continue
-            if key is not None and current == target and re.match(
-                rf"^\s*{re.escape(key)}\s*=", line
+            if (
+                key is not None
+                and current == target
+                and re.match(rf"^\s*{re.escape(key)}\s*=", line)
             ):
                 return number
         return block
@@ -298,8 +307,11 @@ class _Validator:
         return value
 
     def keys(
-        self, table: Mapping[str, Any], path: KeyPath,
-        required: Sequence[str], optional: Sequence[str] = (),
+        self,
+        table: Mapping[str, Any],
+        path: KeyPath,
+        required: Sequence[str],
+        optional: Sequence[str] = (),
     ) -> None:
         for key in table:
             if key not in required and key not in optional:
@@ -337,9 +349,9 @@ class _Validator:
             raise self.fail(path, f"must be >= {minimum}, got {value}")
         return value
 
-    def vector3(self, value: Any, path: KeyPath, *, nonnegative: bool = False) -> NDArray[
-        np.float64
-    ]:
+    def vector3(
+        self, value: Any, path: KeyPath, *, nonnegative: bool = False
+    ) -> NDArray[np.float64]:
         if not isinstance(value, list) or len(value) != 3:
             raise self.fail(path, "must be an array of three numbers [x, y, z]")
         out = np.array([self.number(v, (*path, i)) for i, v in enumerate(value)])
@@ -368,7 +380,10 @@ class _Validator:
         features = tuple(self.feature(f, ("features", i)) for i, f in enumerate(features_raw))
         self.check_ids(features)
         return PartProgram(
-            name=name, version=str(version_raw), features=features, defaults=defaults,
+            name=name,
+            version=str(version_raw),
+            features=features,
+            defaults=defaults,
             description=description,
         )
 
@@ -376,26 +391,45 @@ class _Validator:
         path: KeyPath = ("defaults",)
         table = self.table(raw, path)
         base = ProgramDefaults()
-        self.keys(table, path, (), (
-            "fit_method", "uncertain_policy", "coverage_factor", "monte_carlo_samples",
-            "monte_carlo_seed",
-        ))
-        fit = self.string(table.get("fit_method", base.fit_method), (*path, "fit_method"),
-                          FIT_METHODS)
-        policy = self.string(table.get("uncertain_policy", base.uncertain_policy),
-                             (*path, "uncertain_policy"), UNCERTAIN_POLICIES)
-        k = self.number(table.get("coverage_factor", base.coverage_factor),
-                        (*path, "coverage_factor"))
+        self.keys(
+            table,
+            path,
+            (),
+            (
+                "fit_method",
+                "uncertain_policy",
+                "coverage_factor",
+                "monte_carlo_samples",
+                "monte_carlo_seed",
+            ),
+        )
+        fit = self.string(
+            table.get("fit_method", base.fit_method), (*path, "fit_method"), FIT_METHODS
+        )
+        policy = self.string(
+            table.get("uncertain_policy", base.uncertain_policy),
+            (*path, "uncertain_policy"),
+            UNCERTAIN_POLICIES,
+        )
+        k = self.number(
+            table.get("coverage_factor", base.coverage_factor), (*path, "coverage_factor")
+        )
         if k <= 0:
             raise self.fail((*path, "coverage_factor"), f"must be > 0, got {k}")
-        samples = self.integer(table.get("monte_carlo_samples", base.monte_carlo_samples),
-                               (*path, "monte_carlo_samples"), MIN_MONTE_CARLO_SAMPLES)
-        seed = self.integer(table.get("monte_carlo_seed", base.monte_carlo_seed),
-                            (*path, "monte_carlo_seed"), 0)
+        samples = self.integer(
+            table.get("monte_carlo_samples", base.monte_carlo_samples),
+            (*path, "monte_carlo_samples"),
+            MIN_MONTE_CARLO_SAMPLES,
+        )
+        seed = self.integer(
+            table.get("monte_carlo_seed", base.monte_carlo_seed), (*path, "monte_carlo_seed"), 0
+        )
         return ProgramDefaults(
             fit_method=cast(FitMethodName, fit),
             uncertain_policy=cast(UncertainPolicyName, policy),
-            coverage_factor=k, monte_carlo_samples=samples, monte_carlo_seed=seed,
+            coverage_factor=k,
+            monte_carlo_samples=samples,
+            monte_carlo_seed=seed,
         )
 
     def gantry_pose(self, raw: Any, path: KeyPath) -> GantryPose:
@@ -426,7 +460,10 @@ class _Validator:
             if "gantry_pose" in table:
                 pose = self.gantry_pose(table["gantry_pose"], (*path, "gantry_pose"))
             return FeatureSpec(
-                id=feature_id, kind="flange_point", nominal_mm=nominal, tolerance_mm=tolerance,
+                id=feature_id,
+                kind="flange_point",
+                nominal_mm=nominal,
+                tolerance_mm=tolerance,
                 gantry_pose=pose,
             )
         plane_z = self.number(table["plane_z_mm"], (*path, "plane_z_mm"))
@@ -440,8 +477,12 @@ class _Validator:
             )
         poses = tuple(self.pose(p, (*path, "poses", j)) for j, p in enumerate(poses_raw))
         return FeatureSpec(
-            id=feature_id, kind="lower_arm_point", nominal_mm=nominal, tolerance_mm=tolerance,
-            poses=poses, plane_z_mm=plane_z,
+            id=feature_id,
+            kind="lower_arm_point",
+            nominal_mm=nominal,
+            tolerance_mm=tolerance,
+            poses=poses,
+            plane_z_mm=plane_z,
         )
 
     def pose(self, raw: Any, path: KeyPath) -> LowerArmPose:
@@ -454,7 +495,9 @@ class _Validator:
         if not scara.strip():
             raise self.fail((*path, "scara_pose"), "must not be empty")
         return LowerArmPose(
-            id=self.identifier(table["id"], (*path, "id")), scara_pose=scara, gantry_pose=gantry,
+            id=self.identifier(table["id"], (*path, "id")),
+            scara_pose=scara,
+            gantry_pose=gantry,
         )
 
     def check_ids(self, features: Sequence[FeatureSpec]) -> None:
@@ -468,7 +511,8 @@ class _Validator:
             for ident, path in entries:
                 if ident in seen:
                     raise self.fail(
-                        path, f"duplicate id {ident!r} (also at {_key_text(seen[ident])})",
+                        path,
+                        f"duplicate id {ident!r} (also at {_key_text(seen[ident])})",
                     )
                 seen[ident] = path
         flanges = sum(1 for f in features if f.kind == "flange_point")

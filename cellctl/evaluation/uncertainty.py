@@ -78,9 +78,9 @@ class UncertaintyResult:
     seed: int
     sensor_noise_mm: float
     sampled_parameters: tuple[str, ...]
-    mean_mm: FloatArray              # mean of the trial deviations
-    interval_low_mm: FloatArray      # 2.5 % quantile of the trial deviations
-    interval_high_mm: FloatArray     # 97.5 % quantile
+    mean_mm: FloatArray  # mean of the trial deviations
+    interval_low_mm: FloatArray  # 2.5 % quantile of the trial deviations
+    interval_high_mm: FloatArray  # 97.5 % quantile
 
     def to_json(self) -> dict[str, Any]:
         """Diagnostics object for the top level of an evaluation's JSON."""
@@ -119,10 +119,10 @@ def _finite_list(values: FloatArray) -> list[float | None]:
 class _Layout:
     """Index bookkeeping: where each feature's readings sit in the stacked (N, 3) raw array."""
 
-    ids: tuple[str, ...]                       # measurement ids in stacking order
-    flange_rows: NDArray[np.intp]              # rows of the flange readings
-    flange_nominal: FloatArray                 # (n_flange, 3)
-    flange_feature_index: NDArray[np.intp]     # program feature index of each flange row
+    ids: tuple[str, ...]  # measurement ids in stacking order
+    flange_rows: NDArray[np.intp]  # rows of the flange readings
+    flange_nominal: FloatArray  # (n_flange, 3)
+    flange_feature_index: NDArray[np.intp]  # program feature index of each flange row
     arms: tuple[tuple[int, tuple[int, int, int], float, FloatArray], ...]
     # (feature index, reading rows of the three poses, plane z, nominal)
 
@@ -138,7 +138,8 @@ def _layout(program: PartProgram) -> _Layout:
             float(f.plane_z_mm if f.plane_z_mm is not None else np.nan),
             np.asarray(f.nominal_mm, dtype=np.float64),
         )
-        for i, f in enumerate(program.features) if f.kind == "lower_arm_point"
+        for i, f in enumerate(program.features)
+        if f.kind == "lower_arm_point"
     )
     return _Layout(
         ids=ids,
@@ -160,7 +161,9 @@ def stack_readings(raw_mm: Mapping[str, ArrayLike], program: PartProgram) -> Flo
 
 
 def deviations_batch(
-    cell_mm: FloatArray, program: PartProgram, layout: _Layout | None = None,
+    cell_mm: FloatArray,
+    program: PartProgram,
+    layout: _Layout | None = None,
     start: RigidTransform | None = None,
 ) -> FloatArray:
     """Least-squares-fitted deviations for a batch of compensated readings.
@@ -183,14 +186,20 @@ def deviations_batch(
     out[:, lay.flange_feature_index, :] = design[:, lay.flange_rows, :] - lay.flange_nominal
     for index, (r1, r2, r3), plane_z, nominal in lay.arms:  # loop over features, not samples
         point = lower_arm_points_batch(
-            design[:, r1, :], design[:, r2, :], design[:, r3, :], plane_z, nominal,
+            design[:, r1, :],
+            design[:, r2, :],
+            design[:, r3, :],
+            plane_z,
+            nominal,
         )
         out[:, index, :] = point - nominal
     return out
 
 
 def sample_parameters(
-    gantry: GantryParameters, covariance: ArrayLike | None, samples: int,
+    gantry: GantryParameters,
+    covariance: ArrayLike | None,
+    samples: int,
     rng: np.random.Generator,
 ) -> tuple[FloatArray, tuple[str, ...]]:
     """Draw (M, 13) parameter vectors from N(estimate, covariance) over the free parameters.
@@ -264,8 +273,8 @@ def monte_carlo_uncertainty(
     start = fit_kabsch(estimate[layout.flange_rows], layout.flange_nominal).transform
     dev = deviations_batch(cell, program, layout, start)
 
-    failed_rows: NDArray[np.bool_] = ~np.all(np.isfinite(dev), axis=2)   # (M, F)
-    feature_failed: NDArray[np.bool_] = np.any(failed_rows, axis=0)       # (F,)
+    failed_rows: NDArray[np.bool_] = ~np.all(np.isfinite(dev), axis=2)  # (M, F)
+    feature_failed: NDArray[np.bool_] = np.any(failed_rows, axis=0)  # (F,)
     tail = 0.5 * (1.0 - COVERAGE_PROBABILITY)
     if feature_failed.any():
         # Diagnostics from the trials that worked; U itself becomes NaN for those features.
@@ -284,9 +293,15 @@ def monte_carlo_uncertainty(
     expanded[feature_failed, :] = np.nan
     return UncertaintyResult(
         feature_ids=tuple(f.id for f in program.features),
-        standard_mm=standard, expanded_mm=expanded, coverage_factor=float(coverage_factor),
-        samples=samples, failed_samples=int(np.count_nonzero(np.any(failed_rows, axis=1))),
+        standard_mm=standard,
+        expanded_mm=expanded,
+        coverage_factor=float(coverage_factor),
+        samples=samples,
+        failed_samples=int(np.count_nonzero(np.any(failed_rows, axis=1))),
         seed=seed,
-        sensor_noise_mm=float(sensor_noise_mm), sampled_parameters=sampled,
-        mean_mm=mean, interval_low_mm=low, interval_high_mm=high,
+        sensor_noise_mm=float(sensor_noise_mm),
+        sampled_parameters=sampled,
+        mean_mm=mean,
+        interval_low_mm=low,
+        interval_high_mm=high,
     )

@@ -176,8 +176,11 @@ def circle_plane_z_intersection(circle: Circle3D, z_mm: float, nominal_mm: Array
         raise GeometryError(f"z_mm must be finite, got {z_mm!r}")
     nominal = validate_point(nominal_mm, "nominal_mm")
     points, s, miss = _plane_z_crossings(
-        circle.center_mm[None, :], np.array([circle.radius_mm]), circle.normal[None, :],
-        z, nominal[None, :],
+        circle.center_mm[None, :],
+        np.array([circle.radius_mm]),
+        circle.normal[None, :],
+        z,
+        nominal[None, :],
     )
     if s[0] < PARALLEL_TOL:
         zc = float(circle.center_mm[2])

@@ -42,8 +42,19 @@ L0_MM: float = 2190.0
 """Nominal distance between rails X1 and X2 (the paper's gantry specification), mm."""
 
 PARAMETER_NAMES: tuple[str, ...] = (
-    "h_x_mm", "h_y_mm", "h_z_mm", "cos_theta_y", "cos_theta_z",
-    "cos_psi_x", "cos_psi_y", "s_y_mm", "s_z_mm", "k_x1", "k_x2", "k_y", "k_z",
+    "h_x_mm",
+    "h_y_mm",
+    "h_z_mm",
+    "cos_theta_y",
+    "cos_theta_z",
+    "cos_psi_x",
+    "cos_psi_y",
+    "s_y_mm",
+    "s_z_mm",
+    "k_x1",
+    "k_x2",
+    "k_y",
+    "k_z",
 )
 """The 13 model parameters, in the order of :meth:`GantryParameters.as_vector`."""
 
@@ -105,15 +116,18 @@ class GantryParameters:
             try:
                 v = float(value)
             except (TypeError, ValueError) as exc:
-                raise GeometryError(f"gantry parameter {f.name} must be a number, "
-                                    f"got {value!r}") from exc
+                raise GeometryError(
+                    f"gantry parameter {f.name} must be a number, got {value!r}"
+                ) from exc
             if not math.isfinite(v):
                 raise GeometryError(f"gantry parameter {f.name} must be finite, got {v!r}")
             object.__setattr__(self, f.name, v)
         for name in ("k_x1", "k_x2", "k_y", "k_z"):
             if not 0.5 < getattr(self, name) < 1.5:
-                raise GeometryError(f"ball-screw coefficient {name} = {getattr(self, name)!r} "
-                                    "is not a scale factor near 1")
+                raise GeometryError(
+                    f"ball-screw coefficient {name} = {getattr(self, name)!r} "
+                    "is not a scale factor near 1"
+                )
         if self.l0_mm <= 0.0:
             raise GeometryError(f"l0_mm must be > 0, got {self.l0_mm!r}")
         _check_cosines(np.array(self.cos_theta_y), np.array(self.cos_theta_z), "rail X2")
@@ -146,39 +160,63 @@ class GantryParameters:
         th = np.radians(np.asarray(theta_deg, dtype=float).reshape(-1))
         ps = np.radians(np.asarray(psi_deg, dtype=float).reshape(-1))
         kk = np.asarray(k, dtype=float).reshape(-1)
-        if h.shape != (3,) or th.shape[0] not in (2, 3) or ps.shape[0] not in (2, 3) \
-                or kk.shape != (4,):
-            raise GeometryError("from_paper_angles needs h_mm (3,), theta_deg (2,), "
-                                "psi_deg (2,) and k (4,)")
+        if (
+            h.shape != (3,)
+            or th.shape[0] not in (2, 3)
+            or ps.shape[0] not in (2, 3)
+            or kk.shape != (4,)
+        ):
+            raise GeometryError(
+                "from_paper_angles needs h_mm (3,), theta_deg (2,), psi_deg (2,) and k (4,)"
+            )
         cx_t, cy_t = math.cos(th[0]), math.cos(th[1])
         rest = 1.0 - cx_t * cx_t - cy_t * cy_t
         if rest < -1e-15:
-            raise GeometryError(f"theta_x, theta_y = {np.degrees(th[:2])} deg are no direction "
-                                "angles of a unit vector (eq. 1 has no real solution)")
+            raise GeometryError(
+                f"theta_x, theta_y = {np.degrees(th[:2])} deg are no direction "
+                "angles of a unit vector (eq. 1 has no real solution)"
+            )
         cz_t = math.sqrt(max(rest, 0.0))  # eq. 1
         cx_p, cy_p = math.cos(ps[0]), math.cos(ps[1])
-        return cls(h_x_mm=float(h[0]), h_y_mm=float(h[1]), h_z_mm=float(h[2]),
-                   cos_theta_y=cy_t, cos_theta_z=cz_t, cos_psi_x=cx_p, cos_psi_y=cy_p,
-                   s_y_mm=float(s_y_mm), s_z_mm=float(s_z_mm),
-                   k_x1=float(kk[0]), k_x2=float(kk[1]), k_y=float(kk[2]), k_z=float(kk[3]),
-                   l0_mm=l0_mm)
+        return cls(
+            h_x_mm=float(h[0]),
+            h_y_mm=float(h[1]),
+            h_z_mm=float(h[2]),
+            cos_theta_y=cy_t,
+            cos_theta_z=cz_t,
+            cos_psi_x=cx_p,
+            cos_psi_y=cy_p,
+            s_y_mm=float(s_y_mm),
+            s_z_mm=float(s_z_mm),
+            k_x1=float(kk[0]),
+            k_x2=float(kk[1]),
+            k_y=float(kk[2]),
+            k_z=float(kk[3]),
+            l0_mm=l0_mm,
+        )
 
     def x2_direction(self) -> FloatArray:
         """Unit direction of rail X2 (cos θx, cos θy, cos θz), cell frame."""
-        cx = math.sqrt(1.0 - self.cos_theta_y ** 2 - self.cos_theta_z ** 2)
+        cx = math.sqrt(1.0 - self.cos_theta_y**2 - self.cos_theta_z**2)
         return np.array([cx, self.cos_theta_y, self.cos_theta_z])
 
     def z_direction(self) -> FloatArray:
         """Unit direction of the Z ram (cos ψx, cos ψy, cos ψz), cell frame."""
-        cz = math.sqrt(1.0 - self.cos_psi_x ** 2 - self.cos_psi_y ** 2)
+        cz = math.sqrt(1.0 - self.cos_psi_x**2 - self.cos_psi_y**2)
         return np.array([self.cos_psi_x, self.cos_psi_y, cz])
 
     def angles_deg(self) -> dict[str, float]:
         """θx, θy, θz of rail X2 and ψx, ψy, ψz of the Z ram to the cell axes, degrees."""
         u = np.degrees(np.arccos(np.clip(self.x2_direction(), -1.0, 1.0)))
         w = np.degrees(np.arccos(np.clip(self.z_direction(), -1.0, 1.0)))
-        return {"theta_x": float(u[0]), "theta_y": float(u[1]), "theta_z": float(u[2]),
-                "psi_x": float(w[0]), "psi_y": float(w[1]), "psi_z": float(w[2])}
+        return {
+            "theta_x": float(u[0]),
+            "theta_y": float(u[1]),
+            "theta_z": float(u[2]),
+            "psi_x": float(w[0]),
+            "psi_y": float(w[1]),
+            "psi_z": float(w[2]),
+        }
 
     def as_vector(self) -> FloatArray:
         """The 13 parameters in :data:`PARAMETER_NAMES` order."""
@@ -193,10 +231,10 @@ class GantryParameters:
         """Inverse of :meth:`as_vector`."""
         a = np.asarray(v, dtype=float)
         if a.shape != (N_PARAMETERS,):
-            raise GeometryError(f"a gantry parameter vector has shape ({N_PARAMETERS},), "
-                                f"got {a.shape}")
-        return cls(**{n: float(x) for n, x in zip(PARAMETER_NAMES, a, strict=True)},
-                   l0_mm=l0_mm)
+            raise GeometryError(
+                f"a gantry parameter vector has shape ({N_PARAMETERS},), got {a.shape}"
+            )
+        return cls(**{n: float(x) for n, x in zip(PARAMETER_NAMES, a, strict=True)}, l0_mm=l0_mm)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, float], l0_mm: float = L0_MM) -> GantryParameters:
@@ -247,8 +285,9 @@ def _as_params(params_vec: ArrayLike) -> FloatArray:
     return p
 
 
-def _beam(x: FloatArray, p: FloatArray, l0_mm: float
-          ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+def _beam(
+    x: FloatArray, p: FloatArray, l0_mm: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     """X1' and the beam vector d = C2 - C1 (components) and its length l, for reading x."""
     cty, ctz = p[..., _CTY], p[..., _CTZ]
     ctx = np.sqrt(1.0 - cty * cty - ctz * ctz)  # eq. 1
@@ -269,16 +308,18 @@ def _forward(r: FloatArray, p: FloatArray, l0_mm: float) -> FloatArray:
     cpx, cpy = p[..., _CPX], p[..., _CPY]
     cpz = np.sqrt(1.0 - cpx * cpx - cpy * cpy)  # eq. 6
     # B = C1 + (Y'/l)(C2 - C1) (eq. 3-5), then the tilted ram: p = B + Z' w - S_z e_z (eq. 7)
-    out = np.stack(np.broadcast_arrays(
-        x1 + f * dx + zz * cpx,
-        f * dy + zz * cpy,
-        f * dz + zz * cpz - p[..., _SZ],
-    ), axis=-1)
+    out = np.stack(
+        np.broadcast_arrays(
+            x1 + f * dx + zz * cpx,
+            f * dy + zz * cpy,
+            f * dz + zz * cpz - p[..., _SZ],
+        ),
+        axis=-1,
+    )
     return np.asarray(out, dtype=np.float64)
 
 
-def compensate_array(raw_mm: ArrayLike, params_vec: ArrayLike, l0_mm: float = L0_MM
-                     ) -> FloatArray:
+def compensate_array(raw_mm: ArrayLike, params_vec: ArrayLike, l0_mm: float = L0_MM) -> FloatArray:
     """Raw axis readings (..., 3) mm -> compensated cell coordinates, mm.
 
     ``params_vec`` has shape (..., 13) (or (13,)); its leading dimensions broadcast with those
@@ -307,15 +348,16 @@ def _jacobian(r: FloatArray, params: GantryParameters) -> FloatArray:
     u = params.x2_direction()
     g = p[_KX2] * u - np.array([p[_KX1], 0.0, 0.0])  # d(d)/dx
     ll = length[..., None]
-    dd_dx = g / ll - d * (np.sum(d * g, axis=-1, keepdims=True) / ll ** 3)
+    dd_dx = g / ll - d * (np.sum(d * g, axis=-1, keepdims=True) / ll**3)
     col_x = np.array([p[_KX1], 0.0, 0.0]) + yy[..., None] * dd_dx
     col_y = p[_KY] * d / ll
     col_z = np.broadcast_to(p[_KZ] * params.z_direction(), col_x.shape)
     return np.stack([col_x, col_y, col_z], axis=-1)
 
 
-def uncompensate(cell_mm: ArrayLike, params: GantryParameters, tol_mm: float = 1e-12,
-                 max_iter: int = 50) -> FloatArray:
+def uncompensate(
+    cell_mm: ArrayLike, params: GantryParameters, tol_mm: float = 1e-12, max_iter: int = 50
+) -> FloatArray:
     """Cell coordinates (..., 3) mm -> the raw readings that :func:`compensate` maps onto them.
 
     Vectorized Newton iteration with the analytic 3x3 Jacobian; the map is a small perturbation
@@ -364,6 +406,7 @@ def parameter_subset_indices(names: Sequence[str]) -> list[int]:
     name."""
     unknown = [n for n in names if n not in PARAMETER_NAMES]
     if unknown:
-        raise GeometryError(f"unknown gantry parameter(s) {unknown}; known: "
-                            f"{', '.join(PARAMETER_NAMES)}")
+        raise GeometryError(
+            f"unknown gantry parameter(s) {unknown}; known: {', '.join(PARAMETER_NAMES)}"
+        )
     return [PARAMETER_NAMES.index(n) for n in names]

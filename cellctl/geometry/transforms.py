@@ -63,8 +63,9 @@ def validate_points(
     return arr
 
 
-def validate_point(point: ArrayLike, name: str, *, error: type[CellctlError] = GeometryError
-                   ) -> FloatArray:
+def validate_point(
+    point: ArrayLike, name: str, *, error: type[CellctlError] = GeometryError
+) -> FloatArray:
     """Return one point as a fresh float64 ``(3,)`` array (mm) or raise ``error``."""
     arr = _as_float_array(point, name, error)
     if arr.shape != (3,):

@@ -135,24 +135,19 @@ def _first_last_max(
 def _first_last_index(
     a: NDArray[np.unsignedinteger],
 ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.unsignedinteger]]:
-    # A packed key (value << bits | index) turns argmax along axis 0 into a contiguous
-    # max-reduction; the index part is reversed for the first occurrence.
+    """First and last index of the maximum along axis 0, and the maximum.
+
+    Contiguous reductions only (``argmax`` along axis 0 is strided and several times slower):
+    the maximum, an equality mask, then the largest of ``mask * (n - i)`` and ``mask * (i + 1)``.
+    """
     n = a.shape[0]
-    bits = max(int(n - 1).bit_length(), 1)
-    vbits = 8 * a.dtype.itemsize
-    key_t: type[np.unsignedinteger] = (
-        np.uint16 if vbits + bits <= 16 else np.uint32 if vbits + bits <= 32 else np.uint64
-    )
-    idx: NDArray[np.unsignedinteger] = np.arange(n, dtype=key_t)[:, None]
-    mask = (1 << bits) - 1
-    key: NDArray[np.unsignedinteger] = a.astype(key_t)
-    key <<= bits
-    klast = (key | idx).max(axis=0)
-    key |= mask - idx
-    kfirst = key.max(axis=0)
-    first = mask - (kfirst & mask).astype(np.intp)
-    last = (klast & mask).astype(np.intp)
-    return first, last, (klast >> bits).astype(a.dtype)
+    idx_t = np.uint8 if n < 255 else np.uint16 if n < 65535 else np.uint32
+    colmax = a.max(axis=0)
+    eq = (a == colmax).view(np.uint8)
+    up = np.arange(1, n + 1, dtype=idx_t)[:, None]
+    first = n - (eq * up[::-1]).max(axis=0).astype(np.intp)
+    last = (eq * up).max(axis=0).astype(np.intp) - 1
+    return first, last, colmax
 
 
 def _run_end(img: NDArray[np.unsignedinteger], start: NDArray[np.intp],
@@ -207,49 +202,59 @@ def _choose_runs(
 
 
 def _fit(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp], cols: NDArray[np.intp],
-         half_window: int, sat_level: float,
-         ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
-                    NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Gaussian log-LS fit in a window about ``centre``.
+         half_window: int, sat_level: float | None,
+         ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float32],
+                    NDArray[np.float32], NDArray[np.bool_]]:
+    """Gaussian log-LS fit in a window about ``centre`` (columns ``cols``).
 
-    Returns (shift from centre, fitted sigma, background at the centre, flank differences,
-    contrast of the peak, inside-frame flag).
+    ``sat_level``: clip level whose samples get weight 0, or None when no column here clips.
+    Returns (shift from centre (px), fitted sigma (px), background at the centre (DN), flank
+    sample differences (DN, for the noise estimate), fit-usable flag).
     """
     H, W = img.shape
-    k = half_window + FLANK_GAP + 2
-    offsets = np.arange(-k, k + 1)
-    inside = (centre - k >= 0) & (centre + k <= H - 1)
-    # Windows that would leave the frame are read shifted inside and flagged by ``inside``.
-    safe = np.clip(centre, k, H - 1 - k)
-    raw = img.reshape(-1).take(safe * W + cols + (offsets * W)[:, None]).astype(np.float64)
-    left = 0.5 * (raw[0] + raw[1])
-    right = 0.5 * (raw[-1] + raw[-2])
     inner = FLANK_GAP + 2
-    core_off = offsets[inner:-inner].astype(np.float64)
-    # Background line through the flank means (at -(k - 0.5) and +(k - 0.5)).
-    slope = (right - left) / (2 * k - 1)
-    bg0 = 0.5 * (left + right)
+    k = half_window + inner
+    offsets = np.arange(-k, k + 1)
+    # Windows that would leave the frame are read shifted inside and flagged unusable.
+    inside = (centre >= k) & (centre <= H - 1 - k)
+    safe = np.clip(centre, k, H - 1 - k)
+    raw = img.reshape(-1).take(safe * W + cols + (offsets * W)[:, None]).astype(np.float32)
+    # float32 for the per-sample work (the samples have <= 16 significant bits); the 3x3
+    # solve below runs in float64.
+    left = raw[0] + raw[1]
+    right = raw[-1] + raw[-2]
+    core_off = offsets[inner:-inner].astype(np.float32)
+    # Background line through the flank means at -(k - 0.5) and +(k - 0.5) rows.
+    slope = (right - left) * np.float32(0.5 / (2 * k - 1))
+    bg0 = (left + right) * np.float32(0.25)
     core = raw[inner:-inner]
-    v = core - (bg0 + slope * core_off[:, None])
-    usable = (v > 0.5) & (core < sat_level)
-    vpos = np.where(usable, v, 1.0)
-    wgt = np.where(usable, vpos * vpos, 0.0)
-    y = np.log(vpos)
-    powers = core_off[None, :] ** np.arange(5)[:, None]  # (5, n)
-    S = powers @ wgt                                     # sums w x^k, k = 0..4
-    T = powers[:3] @ (wgt * y)                           # sums w y x^k, k = 0..2
-    s0, s1, s2, s3, s4 = S
-    t0, t1, t2 = T
+    v = core - bg0
+    v -= core_off[:, None] * slope
+    usable = v > 0.5
+    # Samples at or below the background get a negligible weight (<= 0.25 against ~1e4 at the
+    # peak) instead of a branch; clipped samples get weight 0.
+    vpos = np.maximum(v, np.float32(0.5))
+    wgt = vpos * vpos
+    if sat_level is not None:
+        clipped = core >= sat_level
+        wgt[clipped] = 0.0
+        usable &= ~clipped
+    wy = wgt * np.log(vpos)
+    powers = core_off[None, :] ** np.arange(5, dtype=np.float32)[:, None]  # (5, n)
+    s0, s1, s2, s3, s4 = (powers @ wgt).astype(np.float64)      # sums w x^k, k = 0..4
+    t0, t1, t2 = (powers[:3] @ wy).astype(np.float64)           # sums w y x^k, k = 0..2
     # Cramer's rule for the 3x3 normal equations (batched, closed form).
-    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s2 * s3) + s2 * (s1 * s3 - s2 * s2)
+    m1 = s2 * s4 - s3 * s3
+    m2 = s1 * s4 - s2 * s3
+    m3 = s1 * s3 - s2 * s2
+    det = s0 * m1 - s1 * m2 + s2 * m3
     with np.errstate(divide="ignore", invalid="ignore"):
-        b = (s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s2 * s3) + s2 * (s1 * t2 - t1 * s2)) / det
-        c = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
+        b = (s0 * (t1 * s4 - s3 * t2) - t0 * m2 + s2 * (s1 * t2 - t1 * s2)) / det
+        c = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * m3) / det
         shift = -b / (2.0 * c)
         sigma = np.sqrt(-0.5 / c)
     flank_d = np.concatenate([raw[0] - raw[1], raw[-1] - raw[-2]])
-    contrast = core.max(axis=0) - bg0
-    return shift, sigma, bg0, flank_d, contrast, inside & (np.count_nonzero(usable, 0) >= 3)
+    return shift, sigma, bg0, flank_d, inside & (np.count_nonzero(usable, 0) >= 3)
 
 
 def extract_stripe(
@@ -301,20 +306,26 @@ def extract_stripe(
     start, end = _choose_runs(img, first, last, colmax, half_window)
     centre = (start + end) // 2
     W = img.shape[1]
-    cols = np.arange(W)
-    shift, sigma, _bg, flank_d, contrast, ok = _fit(img, centre, cols, half_window, sat_level)
-
+    saturated = colmax >= sat_level
+    any_sat = bool(saturated.any())
+    shift, sigma, bg0, flank_d, ok = _fit(
+        img, centre, np.arange(W), half_window, sat_level if any_sat else None,
+    )
     # Flat (saturated) tops need a window reaching half_window rows past the run, so that the
     # fit sees unclipped samples on both sides: refit those columns only.
-    long_run = np.flatnonzero((colmax >= sat_level) | (end - start > 1))
+    long_run = np.flatnonzero(saturated | (end - start > 1)) if any_sat else \
+        np.flatnonzero(end - start > 1)
     if long_run.size:
         hw_long = min(half_window + int((end - start)[long_run].max() + 1) // 2,
                       (img.shape[0] - 1) // 2 - FLANK_GAP - 2)
-        s2, g2, _b2, _f2, c2, ok2 = _fit(img, centre[long_run], long_run, hw_long, sat_level)
-        shift[long_run], sigma[long_run], contrast[long_run], ok[long_run] = s2, g2, c2, ok2
+        s2, g2, b2, _f2, ok2 = _fit(img, centre[long_run], long_run, hw_long, sat_level)
+        shift[long_run], sigma[long_run], bg0[long_run], ok[long_run] = s2, g2, b2, ok2
+    contrast = colmax.astype(np.float64) - bg0
 
-    med = np.median(np.abs(flank_d))
-    noise = float(_MAD_TO_SIGMA * med / np.sqrt(2.0))
+    absd = np.abs(flank_d)
+    half = absd.size // 2
+    # Median absolute flank difference (upper median for an even count; 2W samples).
+    noise = float(_MAD_TO_SIGMA * np.partition(absd, half)[half] / np.sqrt(2.0))
     threshold = max(threshold_sigma * noise, float(min_contrast))
     reach = np.maximum(half_window, (end - start + 1) / 2 + 1)
     valid = (ok & (contrast > threshold) & np.isfinite(shift) & np.isfinite(sigma)
@@ -327,7 +338,7 @@ def extract_stripe(
         peak=colmax.astype(np.float64),
         contrast=contrast,
         width=width,
-        saturated=colmax >= sat_level,
+        saturated=saturated,
         valid=valid,
         noise_dn=noise,
         rows=rows,

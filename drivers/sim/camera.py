@@ -74,19 +74,40 @@ class SensorTruth:
 
     @classmethod
     def nominal(
-        cls, width: int = 1280, height: int = 1024, *, focal_px: float = 2600.0,
-        standoff_mm: float = 200.0, baseline_mm: float = 100.0,
+        cls,
+        width: int = 1280,
+        height: int = 1024,
+        *,
+        focal_px: float = 2600.0,
+        standoff_mm: float = 200.0,
+        baseline_mm: float = 100.0,
     ) -> SensorTruth:
         """The design optics: principal point at the image centre, mild barrel distortion."""
-        return cls._build(width, height, focal_px, focal_px, (width - 1) / 2.0,
-                          (height - 1) / 2.0, np.array([-0.08, 0.03, 0.0, 0.0, 0.0]),
-                          standoff_mm, baseline_mm, Rotation.identity(), np.zeros(3),
-                          Placement.identity())
+        return cls._build(
+            width,
+            height,
+            focal_px,
+            focal_px,
+            (width - 1) / 2.0,
+            (height - 1) / 2.0,
+            np.array([-0.08, 0.03, 0.0, 0.0, 0.0]),
+            standoff_mm,
+            baseline_mm,
+            Rotation.identity(),
+            np.zeros(3),
+            Placement.identity(),
+        )
 
     @classmethod
     def random(
-        cls, rng: np.random.Generator, width: int = 1280, height: int = 1024, *,
-        focal_px: float = 2600.0, standoff_mm: float = 200.0, baseline_mm: float = 100.0,
+        cls,
+        rng: np.random.Generator,
+        width: int = 1280,
+        height: int = 1024,
+        *,
+        focal_px: float = 2600.0,
+        standoff_mm: float = 200.0,
+        baseline_mm: float = 100.0,
     ) -> SensorTruth:
         """A head as built: focal length +-2 %, principal point +-15 px, distortion k1 in
         [-0.12, -0.04], small tangential terms; camera pointing off by up to ~0.3 deg, laser sheet
@@ -95,20 +116,39 @@ class SensorTruth:
         fy = f * (1.0 + rng.uniform(-0.002, 0.002))
         cx = (width - 1) / 2.0 + rng.uniform(-15.0, 15.0)
         cy = (height - 1) / 2.0 + rng.uniform(-15.0, 15.0)
-        dist = np.array([rng.uniform(-0.12, -0.04), rng.uniform(0.0, 0.06),
-                         rng.uniform(-5e-4, 5e-4), rng.uniform(-5e-4, 5e-4), 0.0])
+        dist = np.array(
+            [
+                rng.uniform(-0.12, -0.04),
+                rng.uniform(0.0, 0.06),
+                rng.uniform(-5e-4, 5e-4),
+                rng.uniform(-5e-4, 5e-4),
+                0.0,
+            ]
+        )
         cam_err = Rotation.from_rotvec(np.radians(rng.uniform(-0.3, 0.3, 3)))
         laser_tilt = np.radians(rng.uniform(-0.3, 0.3, 2))
-        mount = Placement(Rotation.from_rotvec(np.radians(rng.normal(0.0, 0.2, 3))),
-                          rng.normal(0.0, 0.5, 3))
-        return cls._build(width, height, f, fy, cx, cy, dist, standoff_mm, baseline_mm,
-                          cam_err, laser_tilt, mount)
+        mount = Placement(
+            Rotation.from_rotvec(np.radians(rng.normal(0.0, 0.2, 3))), rng.normal(0.0, 0.5, 3)
+        )
+        return cls._build(
+            width, height, f, fy, cx, cy, dist, standoff_mm, baseline_mm, cam_err, laser_tilt, mount
+        )
 
     @classmethod
     def _build(
-        cls, width: int, height: int, fx: float, fy: float, cx: float, cy: float,
-        dist: FloatArray, standoff: float, baseline: float, cam_err: Rotation,
-        laser_tilt: FloatArray, mount: Placement,
+        cls,
+        width: int,
+        height: int,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        dist: FloatArray,
+        standoff: float,
+        baseline: float,
+        cam_err: Rotation,
+        laser_tilt: FloatArray,
+        mount: Placement,
     ) -> SensorTruth:
         if width < 16 or height < 16:
             raise ValueError(f"image size {width}x{height} is too small")
@@ -128,14 +168,17 @@ class SensorTruth:
         """Project sensor-frame points (N, 3) to pixels (N, 2) with the true lens distortion."""
         p = np.ascontiguousarray(np.asarray(points_sensor_mm, dtype=np.float64).reshape(-1, 1, 3))
         rvec = self.camera_rotation.as_rotvec().reshape(3, 1)
-        uv, _ = cv2.projectPoints(p, rvec, self.camera_translation_mm.reshape(3, 1),
-                                  self.camera_matrix, self.dist_coeffs)
+        uv, _ = cv2.projectPoints(
+            p, rvec, self.camera_translation_mm.reshape(3, 1), self.camera_matrix, self.dist_coeffs
+        )
         out: FloatArray = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         return out
 
     def to_camera(self, points_sensor_mm: ArrayLike) -> FloatArray:
-        out: FloatArray = self.camera_rotation.apply(
-            np.asarray(points_sensor_mm, dtype=float).reshape(-1, 3)) + self.camera_translation_mm
+        out: FloatArray = (
+            self.camera_rotation.apply(np.asarray(points_sensor_mm, dtype=float).reshape(-1, 3))
+            + self.camera_translation_mm
+        )
         return out
 
 
@@ -197,8 +240,15 @@ class StripeRenderer:
     """Vectorized renderer of laser-stripe frames for one sensor in one world."""
 
     def __init__(
-        self, world: World, sensor: SensorTruth, *, width: int = 1280, height: int = 1024,
-        bit_depth: int = 8, settings: RenderSettings | None = None, seed: int = 0,
+        self,
+        world: World,
+        sensor: SensorTruth,
+        *,
+        width: int = 1280,
+        height: int = 1024,
+        bit_depth: int = 8,
+        settings: RenderSettings | None = None,
+        seed: int = 0,
     ) -> None:
         if bit_depth not in (8, 16):
             raise ValueError(f"bit_depth must be 8 or 16, got {bit_depth}")
@@ -243,10 +293,16 @@ class StripeRenderer:
         n = _unit(pl.apply_vectors(s.normal))
         ax = _unit(pl.apply_vectors(s.in_plane_x))
         ay = np.cross(n, ax)
-        spots = _surface_spots(s.feature, self.seed, self.settings.shiny_spots_per_surface,
-                               s.half_size_mm, s.hole_radius_mm)
-        return _CellSurface(s.feature, pl.apply(s.centre_mm), n, ax, ay, s.half_size_mm,
-                            s.hole_radius_mm, spots)
+        spots = _surface_spots(
+            s.feature,
+            self.seed,
+            self.settings.shiny_spots_per_surface,
+            s.half_size_mm,
+            s.hole_radius_mm,
+        )
+        return _CellSurface(
+            s.feature, pl.apply(s.centre_mm), n, ax, ay, s.half_size_mm, s.hole_radius_mm, spots
+        )
 
     def stripe_truth(
         self, pose: GantryPosition, load: Load, arm_pose: int = 1
@@ -311,8 +367,11 @@ class StripeRenderer:
                 edge = np.minimum(edge, rad - surf.hole)
             visible = (cam_centre - p_col) @ n_s > 0  # camera on the lit side of the surface
             below = emitter[2] - p_col[:, 2]
-            lit = ((emitter - p_col) @ n_s > 0) & (below > 0) \
+            lit = (
+                ((emitter - p_col) @ n_s > 0)
+                & (below > 0)
                 & (np.abs(p_col[:, 0]) < np.tan(self.fan_half_angle) * below)
+            )
             rng_mm = np.linalg.norm(p_col - emitter, axis=1)
             ok = inside & (edge > 0) & visible & lit & (v_col > -10) & (v_col < self.height + 10)
             ok &= rng_mm < best_range
@@ -334,8 +393,15 @@ class StripeRenderer:
 
     # --- photometry -----------------------------------------------------------------------
     def render(
-        self, pose: GantryPosition, load: Load, *, arm_pose: int = 1, exposure_us: int = 500,
-        no_stripe: bool = False, saturated: bool = False, noise: bool = True,
+        self,
+        pose: GantryPosition,
+        load: Load,
+        *,
+        arm_pose: int = 1,
+        exposure_us: int = 500,
+        no_stripe: bool = False,
+        saturated: bool = False,
+        noise: bool = True,
     ) -> RenderResult:
         """Render one frame at ``pose`` of the loaded item (``arm_pose``: SCARA pose 1..3).
 
@@ -352,12 +418,14 @@ class StripeRenderer:
         has = np.isfinite(centre) & (gain > 0)
         cols = np.arange(w, dtype=np.float32)
         bg_row = (st.background_dn * expo * (1.0 + st.background_gradient * cols / w)).astype(
-            np.float32)
+            np.float32
+        )
         img = np.broadcast_to(bg_row, (h, w)).copy()
         speck = np.ones(w)
         if noise:  # speckle: a smooth random modulation along the stripe, new in every frame
-            speck += np.convolve(st.speckle * self._rng.standard_normal(w),
-                                 np.ones(5) / np.sqrt(5.0), mode="same")
+            speck += np.convolve(
+                st.speckle * self._rng.standard_normal(w), np.ones(5) / np.sqrt(5.0), mode="same"
+            )
         amp = np.where(has, st.amplitude_dn * expo * gain * np.clip(speck, 0.2, None), 0.0)
         sig = self.sensor.stripe_sigma_px
         half_band = int(np.ceil(6 * sig))
@@ -366,21 +434,23 @@ class StripeRenderer:
             r0 = np.round(centre[idx]).astype(int)
             rows = r0[None, :] + np.arange(-half_band, half_band + 1)[:, None]
             good = (rows >= 0) & (rows < h)
-            prof = amp[idx][None, :] * np.exp(
-                -0.5 * ((rows - centre[idx][None, :]) / sig) ** 2)
+            prof = amp[idx][None, :] * np.exp(-0.5 * ((rows - centre[idx][None, :]) / sig) ** 2)
             cc = np.broadcast_to(idx[None, :], rows.shape)
             img[rows[good], cc[good]] += prof[good].astype(np.float32)
         if saturated:
             img *= np.float32(st.saturated_fault_gain)
         img *= np.float32(self._scale)
         if noise:
-            var = np.maximum(img, 0.0) * np.float32(st.conversion_gain_dn_per_e * self._scale) \
-                + np.float32((st.read_noise_dn * self._scale) ** 2)
+            var = np.maximum(img, 0.0) * np.float32(
+                st.conversion_gain_dn_per_e * self._scale
+            ) + np.float32((st.read_noise_dn * self._scale) ** 2)
             img += np.sqrt(var) * self._rng.standard_normal((h, w), dtype=np.float32)
         np.clip(img, 0.0, self._full, out=img)
         image: NDArray[np.uint8] | NDArray[np.uint16] = (
-            np.rint(img).astype(np.uint16) if self.bit_depth == 16
-            else np.rint(img).astype(np.uint8))
+            np.rint(img).astype(np.uint16)
+            if self.bit_depth == 16
+            else np.rint(img).astype(np.uint8)
+        )
         peak = amp * self._scale * (st.saturated_fault_gain if saturated else 1.0)
         sat = has & ((peak + bg_row * self._scale) >= self._full)
         if saturated:
@@ -401,19 +471,36 @@ class SimCamera(ExecutorCamera):
     """
 
     def __init__(
-        self, world: World, *, load: Load | None = None, sensor: SensorTruth | None = None,
-        faults: FaultInjector | None = None, width: int = 1280, height: int = 1024,
-        bit_depth: int = 8, exposure_us: int = 500, seed: int = 0,
+        self,
+        world: World,
+        *,
+        load: Load | None = None,
+        sensor: SensorTruth | None = None,
+        faults: FaultInjector | None = None,
+        width: int = 1280,
+        height: int = 1024,
+        bit_depth: int = 8,
+        exposure_us: int = 500,
+        seed: int = 0,
         settings: RenderSettings | None = None,
-        pose_source: Callable[[], GantryPosition] | None = None, frame_time_s: float = 0.0,
+        pose_source: Callable[[], GantryPosition] | None = None,
+        frame_time_s: float = 0.0,
     ) -> None:
         super().__init__(exposure_us)
         self.name = "simulated camera"
         self.world = world
-        self.sensor = sensor or SensorTruth.random(np.random.default_rng([world.seed, 3]),
-                                                   width, height)
-        self.renderer = StripeRenderer(world, self.sensor, width=width, height=height,
-                                       bit_depth=bit_depth, settings=settings, seed=seed)
+        self.sensor = sensor or SensorTruth.random(
+            np.random.default_rng([world.seed, 3]), width, height
+        )
+        self.renderer = StripeRenderer(
+            world,
+            self.sensor,
+            width=width,
+            height=height,
+            bit_depth=bit_depth,
+            settings=settings,
+            seed=seed,
+        )
         self.load = load if load is not None else world.load(world.part)
         self.faults = faults or FaultInjector()
         self.arm_pose = 1
@@ -449,8 +536,12 @@ class SimCamera(ExecutorCamera):
         if self.frame_time_s > 0:
             time.sleep(self.frame_time_s)
         result = self.renderer.render(
-            pose, self.load, arm_pose=self.arm_pose, exposure_us=self.exposure_us,
-            no_stripe=self.faults.active("no_stripe"), saturated=self.faults.active("saturated"),
+            pose,
+            self.load,
+            arm_pose=self.arm_pose,
+            exposure_us=self.exposure_us,
+            no_stripe=self.faults.active("no_stripe"),
+            saturated=self.faults.active("saturated"),
         )
         self.last_render = result
         return result.image, self.exposure_us

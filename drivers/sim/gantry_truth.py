@@ -106,8 +106,9 @@ class InstallationErrors:
             object.__setattr__(self, name, v)
         for name in ("k_x1", "k_x2", "k_y", "k_z"):
             if not 0.9 < getattr(self, name) < 1.1:
-                raise GantryTruthError(f"{name} = {getattr(self, name)!r} is not a ball-screw "
-                                       "scale factor near 1")
+                raise GantryTruthError(
+                    f"{name} = {getattr(self, name)!r} is not a ball-screw scale factor near 1"
+                )
         if self.rail_spacing_mm <= 0.0:
             raise GantryTruthError(f"rail_spacing_mm must be > 0, got {self.rail_spacing_mm!r}")
         if float(self.x2_direction[0]) < 0.99 or float(self.z_direction[2]) < 0.99:
@@ -119,8 +120,12 @@ class InstallationErrors:
             "x2_origin_offset_mm": [float(v) for v in self.x2_origin_offset_mm],
             "x2_direction": [float(v) for v in self.x2_direction],
             "z_direction": [float(v) for v in self.z_direction],
-            "s_y_mm": self.s_y_mm, "s_z_mm": self.s_z_mm,
-            "k_x1": self.k_x1, "k_x2": self.k_x2, "k_y": self.k_y, "k_z": self.k_z,
+            "s_y_mm": self.s_y_mm,
+            "s_z_mm": self.s_z_mm,
+            "k_x1": self.k_x1,
+            "k_x2": self.k_x2,
+            "k_y": self.k_y,
+            "k_z": self.k_z,
             "rail_spacing_mm": self.rail_spacing_mm,
         }
 
@@ -145,8 +150,17 @@ class InstallationErrors:
         s_y = rng.uniform(0.0, 400.0) * scale
         s_z = rng.uniform(0.0, 50.0) * scale
         k = 1.0 + rng.uniform(-400e-6, 400e-6, size=4) * scale
-        return cls(x2_origin_offset_mm=h, x2_direction=d2, z_direction=r, s_y_mm=s_y,
-                   s_z_mm=s_z, k_x1=k[0], k_x2=k[1], k_y=k[2], k_z=k[3])
+        return cls(
+            x2_origin_offset_mm=h,
+            x2_direction=d2,
+            z_direction=r,
+            s_y_mm=s_y,
+            s_z_mm=s_z,
+            k_x1=k[0],
+            k_x2=k[1],
+            k_y=k[2],
+            k_z=k[3],
+        )
 
     @classmethod
     def paper_table3(cls) -> InstallationErrors:
@@ -163,9 +177,14 @@ class InstallationErrors:
         r = np.cos(psi)
         return cls(
             x2_origin_offset_mm=np.array([0.206945, -1.257603, -2.472651]),
-            x2_direction=d2 / np.linalg.norm(d2), z_direction=r / np.linalg.norm(r),
-            s_y_mm=302.385254, s_z_mm=23.581665,
-            k_x1=1.000232, k_x2=0.999656, k_y=1.000137, k_z=0.999828,
+            x2_direction=d2 / np.linalg.norm(d2),
+            z_direction=r / np.linalg.norm(r),
+            s_y_mm=302.385254,
+            s_z_mm=23.581665,
+            k_x1=1.000232,
+            k_x2=0.999656,
+            k_y=1.000137,
+            k_z=0.999828,
         )
 
 

@@ -264,12 +264,13 @@ class SimHardware:
         self.faults = FaultInjector()
         self.soft_limits = soft_limits or CELL_SOFT_LIMITS
         poses = PROGRAM_POSES_MM if program_poses_mm is None else program_poses_mm
-        self.program_poses_mm: dict[str, tuple[float, float, float]] = {
-            k: (float(v[0]), float(v[1]), float(v[2]))
-            for k, v in ((k, np.asarray(v, dtype=float)) for k, v in poses.items())
-        }
-        for k, pose in self.program_poses_mm.items():
-            self.soft_limits.check((*pose, 0.0))  # a program the gantry cannot reach: LimitError
+        self.program_poses_mm: dict[str, tuple[float, float, float]] = {}
+        for k, v in poses.items():
+            a = np.asarray(v, dtype=float)
+            if a.shape != (3,):
+                raise WorldError(f"program pose {k} must be (x, y, z) in mm, got {v!r}")
+            self.program_poses_mm[k] = (float(a[0]), float(a[1]), float(a[2]))
+            self.soft_limits.check((*self.program_poses_mm[k], 0.0))  # unreachable: LimitError
         self.fixture = fit_fixture(self.world, self.program_poses_mm)
         if sensor is None:
             optics = SensorTruth.random(
@@ -334,10 +335,10 @@ class SimHardware:
     async def _shutdown(self) -> None:
         self._state = "stopped"
         self.laser.stop()
-        with contextlib.suppress(Exception):
+        try:
             await self.scara.stop()
-        await self.plc.stop()
-        await self.camera.close()
+        finally:
+            await self.plc.stop()
 
     async def __aenter__(self) -> SimHardware:
         await self.start()

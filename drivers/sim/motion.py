@@ -124,8 +124,13 @@ class MotionPlan:
         n = p.shape[0]
         zeros = np.zeros((n, 1))
         return MotionPlan(
-            t0=t0, starts=zeros, pos=p[:, None].copy(), vel=zeros, acc=zeros,
-            ends=np.zeros(n), final=p,
+            t0=t0,
+            starts=zeros,
+            pos=p[:, None].copy(),
+            vel=zeros,
+            acc=zeros,
+            ends=np.zeros(n),
+            final=p,
         )
 
 
@@ -185,9 +190,7 @@ def plan_move(
     vel = np.stack([np.zeros_like(d), sign * v, sign * v], axis=1)
     pos_acc_end = p0 + sign * 0.5 * a * t_acc * t_acc
     pos = np.stack([p0, pos_acc_end, pos_acc_end + sign * v * (t_cruise_end - t_acc)], axis=1)
-    return MotionPlan(
-        t0=t0, starts=starts, pos=pos, vel=vel, acc=acc, ends=t_end, final=p1.copy()
-    )
+    return MotionPlan(t0=t0, starts=starts, pos=pos, vel=vel, acc=acc, ends=t_end, final=p1.copy())
 
 
 def plan_stop(

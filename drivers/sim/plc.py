@@ -196,7 +196,9 @@ class SimModbusServer(ABC):
         return self
 
     async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         await self.stop()
@@ -280,8 +282,13 @@ class SimModbusServer(ABC):
         return b"" if sending and self._muted() else data
 
     async def _action(
-        self, function_code: int, start_address: int, address: int, count: int,
-        registers: list[int], set_values: list[int] | list[bool] | None,
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
     ) -> ExcCodes | None:
         if self._muted():
             return ExcCodes.DEVICE_BUSY  # not processed; the reply is dropped anyway
@@ -291,7 +298,7 @@ class SimModbusServer(ABC):
             if set_values is None:
                 for area, words in self._images_locked(now):
                     offset = area - start_address
-                    registers[offset:offset + len(words)] = words
+                    registers[offset : offset + len(words)] = words
                 return None
             self.accepted_writes += 1
             self._write_locked(now, address, [int(v) for v in set_values])
@@ -340,7 +347,9 @@ class SimThread:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         self.stop()
@@ -437,8 +446,13 @@ class SimMotionController(SimModbusServer):
         scan_period_s: float = 0.005,
     ) -> None:
         super().__init__(
-            faults, device_id=device_id, host=host, port=port, name=name,
-            scan_period_s=scan_period_s, disconnect_fault=disconnect_fault,
+            faults,
+            device_id=device_id,
+            host=host,
+            port=port,
+            name=name,
+            scan_period_s=scan_period_s,
+            disconnect_fault=disconnect_fault,
             silent_fault=silent_fault,
         )
         FaultInjector.check(axis_fault)
@@ -464,8 +478,9 @@ class SimMotionController(SimModbusServer):
         self._alarm_axis_index = tuple(alarm_axis_index)
         self.clock = SimClock(time_scale)
         now = time.monotonic()
-        self._plan = MotionPlan.hold(np.asarray(initial_position, dtype=float),
-                                     self.clock.sim_from_wall(now))
+        self._plan = MotionPlan.hold(
+            np.asarray(initial_position, dtype=float), self.clock.sim_from_wall(now)
+        )
         self._memo_plan: MotionPlan | None = None
         self._memo_now = -1.0
         self._memo: tuple[float, FloatArray, FloatArray] = (0.0, np.zeros(4), np.zeros(4))
@@ -495,9 +510,7 @@ class SimMotionController(SimModbusServer):
     # -- device hooks --------------------------------------------------------------------
 
     @abstractmethod
-    def _move_target(
-        self, code: Command, targets: FloatArray, pose_no: int
-    ) -> FloatArray | Reason:
+    def _move_target(self, code: Command, targets: FloatArray, pose_no: int) -> FloatArray | Reason:
         """The axis target of MOVE_ABS / MOVE_POSE, or the reason to reject it."""
 
     def _extra_cause(self, p: FloatArray, v: FloatArray) -> int:
@@ -512,8 +525,7 @@ class SimMotionController(SimModbusServer):
 
     def _simdata(self) -> list[SimData]:
         return [
-            SimData(STATUS_ADDRESS, count=STATUS_COUNT, datatype=DataType.REGISTERS,
-                    readonly=True),
+            SimData(STATUS_ADDRESS, count=STATUS_COUNT, datatype=DataType.REGISTERS, readonly=True),
             SimData(HOST_HEARTBEAT_ADDRESS, count=1 + COMMAND_COUNT, datatype=DataType.REGISTERS),
         ]
 
@@ -551,8 +563,9 @@ class SimMotionController(SimModbusServer):
         self._in_position = False
         self._pose_act = 0
 
-    def _raise_alarm(self, code: int, reason: Reason, t: float, p: FloatArray,
-                     v: FloatArray) -> None:
+    def _raise_alarm(
+        self, code: int, reason: Reason, t: float, p: FloatArray, v: FloatArray
+    ) -> None:
         if not self._alarm:
             self._alarm = code  # the first alarm stays in ALARM_CODE until RESET
         busy = self._job is not None
@@ -612,8 +625,9 @@ class SimMotionController(SimModbusServer):
             self._finish(CommandResult.DONE)
             return
         if self._phases:
-            self._plan = plan_move(p, self._phases.pop(0), self.axis_limits, t,
-                                   speed_scale=self.homing_speed_scale)
+            self._plan = plan_move(
+                p, self._phases.pop(0), self.axis_limits, t, speed_scale=self.homing_speed_scale
+            )
             return
         if self._job is Job.HOME:
             self._homed = True
@@ -650,14 +664,21 @@ class SimMotionController(SimModbusServer):
         if (word ^ self._echo) & TOGGLE_BIT == 0:
             return  # same toggle as the echo: no new command
         self._echo = word
-        targets = tuple(decode_dint(self._cmd[i:i + 2]) for i in range(0, 8, 2))
+        targets = tuple(decode_dint(self._cmd[i : i + 2]) for i in range(0, 8, 2))
         result, reason = self._dispatch(now, word, targets)
         self._result, self._reason = result, reason
-        self.command_log.append(CommandRecord(
-            wall_s=now, word=word, code=word & 0xFF,
-            targets=(targets[0], targets[1], targets[2], targets[3]),
-            speed_pct=self._cmd[_SPEED], pose_no=self._cmd[_POSE], result=result, reason=reason,
-        ))
+        self.command_log.append(
+            CommandRecord(
+                wall_s=now,
+                word=word,
+                code=word & 0xFF,
+                targets=(targets[0], targets[1], targets[2], targets[3]),
+                speed_pct=self._cmd[_SPEED],
+                pose_no=self._cmd[_POSE],
+                result=result,
+                reason=reason,
+            )
+        )
 
     def _dispatch(
         self, now: float, word: int, targets: tuple[int, ...]
@@ -703,8 +724,9 @@ class SimMotionController(SimModbusServer):
             return reject, Reason.NOT_HOMED
         if not 1 <= speed <= 100:
             return reject, Reason.INVALID_PARAMETER
-        target = self._move_target(code, np.asarray(targets, dtype=float) / COUNTS_PER_UNIT,
-                                   self._cmd[_POSE])
+        target = self._move_target(
+            code, np.asarray(targets, dtype=float) / COUNTS_PER_UNIT, self._cmd[_POSE]
+        )
         if isinstance(target, Reason):
             return reject, target
         if any(not lo <= x <= hi for x, (lo, hi) in zip(target, self.soft_limits, strict=True)):
@@ -767,16 +789,21 @@ class SimMotionController(SimModbusServer):
         if self._job is Job.HOME:
             bits |= StatusBit.HOMING
         return StatusHeader(
-            map_id=self.map_id, map_version=MAP_VERSION, heartbeat=self._hb, bits=bits,
-            alarm_code=self._alarm, cmd_echo=self._echo, cmd_result=self._result,
-            cmd_reason=self._reason, host_heartbeat_echo=self._host_hb,
+            map_id=self.map_id,
+            map_version=MAP_VERSION,
+            heartbeat=self._hb,
+            bits=bits,
+            alarm_code=self._alarm,
+            cmd_echo=self._echo,
+            cmd_result=self._result,
+            cmd_reason=self._reason,
+            host_heartbeat_echo=self._host_hb,
         )
 
     def _images_locked(self, now: float) -> Sequence[tuple[int, list[int]]]:
         t, p, v = self._state(now)
         status = self._status_tail(self._header_locked(now, t), p, v)
-        return ((STATUS_ADDRESS, status),
-                (HOST_HEARTBEAT_ADDRESS, [self._host_hb, *self._cmd]))
+        return ((STATUS_ADDRESS, status), (HOST_HEARTBEAT_ADDRESS, [self._host_hb, *self._cmd]))
 
     # -- test knobs (thread-safe) --------------------------------------------------------
 
@@ -837,23 +864,35 @@ class SimPlc(SimMotionController):
     ) -> None:
         limits = soft_limits or SoftLimits()
         super().__init__(
-            faults, device_id=device_id, host=host, port=port, name="sim gantry PLC",
-            map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS, axis_limits=axis_limits,
-            soft_limits=limits.ranges(), home_position=(0.0, 0.0, 0.0, 0.0),
-            initial_position=initial_position, axis_fault="axis_alarm", axis_alarm_base=101,
-            following_alarm_base=111, alarm_axis_index=(0, 2, 3, 4), time_scale=time_scale,
-            heartbeat_period_s=heartbeat_period_s, host_watchdog_s=host_watchdog_s,
-            in_position_window=in_position_window_mm, heartbeat_fault="heartbeat_stop",
-            disconnect_fault="plc_disconnect", silent_fault="plc_silent",
+            faults,
+            device_id=device_id,
+            host=host,
+            port=port,
+            name="sim gantry PLC",
+            map_id=GANTRY_MAP_ID,
+            alarms=GANTRY_ALARMS,
+            axis_limits=axis_limits,
+            soft_limits=limits.ranges(),
+            home_position=(0.0, 0.0, 0.0, 0.0),
+            initial_position=initial_position,
+            axis_fault="axis_alarm",
+            axis_alarm_base=101,
+            following_alarm_base=111,
+            alarm_axis_index=(0, 2, 3, 4),
+            time_scale=time_scale,
+            heartbeat_period_s=heartbeat_period_s,
+            host_watchdog_s=host_watchdog_s,
+            in_position_window=in_position_window_mm,
+            heartbeat_fault="heartbeat_stop",
+            disconnect_fault="plc_disconnect",
+            silent_fault="plc_silent",
             scan_period_s=scan_period_s,
         )
         self.skew_static_mm = skew_static_mm
         self.skew_lag_s = skew_lag_s
         self.skew_alarm_mm = skew_alarm_mm
 
-    def _move_target(
-        self, code: Command, targets: FloatArray, pose_no: int
-    ) -> FloatArray | Reason:
+    def _move_target(self, code: Command, targets: FloatArray, pose_no: int) -> FloatArray | Reason:
         if code != Command.MOVE_ABS:
             return Reason.UNKNOWN_COMMAND
         if pose_no:

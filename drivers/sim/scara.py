@@ -78,21 +78,32 @@ class SimScara(SimMotionController):
             limits.check(joints)  # a taught pose outside the limits is a configuration error
         self.poses = {name: np.asarray(j, dtype=float) for name, j in table.items()}
         super().__init__(
-            faults, device_id=device_id, host=host, port=port, name="sim SCARA",
-            map_id=SCARA_MAP_ID, alarms=SCARA_ALARMS, axis_limits=axis_limits,
-            soft_limits=limits.ranges(), home_position=self.poses["HOME"],
-            initial_position=initial_position, axis_fault="scara_fault", axis_alarm_base=301,
-            following_alarm_base=311, alarm_axis_index=(0, 1, 2, 3), time_scale=time_scale,
-            heartbeat_period_s=heartbeat_period_s, host_watchdog_s=host_watchdog_s,
-            in_position_window=in_position_window, scan_period_s=scan_period_s,
+            faults,
+            device_id=device_id,
+            host=host,
+            port=port,
+            name="sim SCARA",
+            map_id=SCARA_MAP_ID,
+            alarms=SCARA_ALARMS,
+            axis_limits=axis_limits,
+            soft_limits=limits.ranges(),
+            home_position=self.poses["HOME"],
+            initial_position=initial_position,
+            axis_fault="scara_fault",
+            axis_alarm_base=301,
+            following_alarm_base=311,
+            alarm_axis_index=(0, 1, 2, 3),
+            time_scale=time_scale,
+            heartbeat_period_s=heartbeat_period_s,
+            host_watchdog_s=host_watchdog_s,
+            in_position_window=in_position_window,
+            scan_period_s=scan_period_s,
         )
 
     def _home_pose_no(self) -> int:
         return POSES["HOME"]
 
-    def _move_target(
-        self, code: Command, targets: FloatArray, pose_no: int
-    ) -> FloatArray | Reason:
+    def _move_target(self, code: Command, targets: FloatArray, pose_no: int) -> FloatArray | Reason:
         if code == Command.MOVE_ABS:
             return Reason.INVALID_PARAMETER if pose_no else targets
         if code == Command.MOVE_POSE:

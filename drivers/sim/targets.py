@@ -4,8 +4,8 @@ What the sensor calibration (in ``cellctl.vision.sensor_calibration``) is tested
 
 - :func:`render_chessboard`: a printed chessboard on a flat plate, lit by ambient light (laser
   off). Each pixel's board coordinates come from undistorting every pixel centre with the
-  true lens (``cv2.undistortPoints``) and meeting the board plane; edges are anti-aliased by a box filter
-  of the pixel's footprint on the board.
+  true lens (``cv2.undistortPoints``) and meeting the board plane; edges are anti-aliased by a
+  box filter of the pixel's footprint on the board.
 - :func:`render_plate_stripe`: the laser stripe (ambient off) on that same flat plate.
 - :func:`render_sphere_stripe`: the laser stripe on a reference sphere.
 - :func:`plate_poses`, :func:`chessboard_views`: target poses for the calibrations.
@@ -38,14 +38,16 @@ class Chessboard:
     """A printed chessboard: ``inner`` = (columns, rows) of inner corners, square side (mm)."""
 
     inner: tuple[int, int] = (9, 7)
-    square_mm: float = 7.0
+    square_mm: float = 6.0
 
     def corners(self) -> FloatArray:
         """Inner corners (N, 3) in the board frame (mm, z = 0), row-major (x fastest), the
         order ``cv2.findChessboardCorners`` reports for an unrotated view."""
         nx, ny = self.inner
         gx, gy = np.meshgrid(np.arange(nx), np.arange(ny))
-        return np.column_stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)]) * self.square_mm
+        out: FloatArray = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)]).astype(
+            np.float64) * self.square_mm
+        return out
 
     @property
     def centre_mm(self) -> FloatArray:
@@ -91,7 +93,6 @@ def render_chessboard(
     mid-grey. Anti-aliasing: each pixel's value is the box-filtered checker pattern over the
     pixel's footprint on the board (from the local derivatives of the board coordinates)."""
     st = settings or RenderSettings()
-    k, dist = sensor.camera_matrix, sensor.dist_coeffs
     xy = _undistorted_grid(sensor, width, height)
     # ray (x, y, 1) meets the board plane; board coordinates by the inverse rigid transform
     r = pose.rotation.as_matrix()
@@ -119,13 +120,7 @@ def render_chessboard(
     checker = edge(bx + 1.0, fx) * edge(by + 1.0, fy)  # +1: the corner square is dark
     value = 0.5 * (light_dn + dark_dn) - 0.5 * (light_dn - dark_dn) * checker
 
-    def inside(lo: float, hi: float) -> FloatArray:
-        dx = np.minimum(bx - lo, hi - bx) / np.maximum(fx, 1e-6)
-        dy = np.minimum(by - lo, hi - by) / np.maximum(fy, 1e-6)
-        out: FloatArray = (0.5 + 0.5 * np.clip(dx, -1, 1)) * (0.5 + 0.5 * np.clip(dy, -1, 1))
-        return out
-
-    m_sq = inside(-1.0, 0.0) if False else _inside_box(bx, by, fx, fy, (-1.0, nx), (-1.0, ny))
+    m_sq = _inside_box(bx, by, fx, fy, (-1.0, nx), (-1.0, ny))
     m_mg = _inside_box(bx, by, fx, fy, (-2.0, nx + 1.0), (-2.0, ny + 1.0))
     img = m_sq * value + (1.0 - m_sq) * (m_mg * light_dn + (1.0 - m_mg) * 0.5 * light_dn)
     img = np.where(t > 0, img, 0.0)
@@ -145,8 +140,9 @@ def _undistorted_grid(sensor: SensorTruth, width: int, height: int) -> FloatArra
     uu, vv = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     pix = np.column_stack([uu.ravel(), vv.ravel()]).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    xy = cv2.undistortPoints(pix, sensor.camera_matrix, sensor.dist_coeffs, None, None, None,
-                             crit).reshape(height, width, 2)
+    xy: FloatArray = np.asarray(cv2.undistortPoints(
+        pix, sensor.camera_matrix, sensor.dist_coeffs, None, None, None, crit),
+        dtype=np.float64).reshape(height, width, 2)
     if len(_GRID_CACHE) > 8:
         _GRID_CACHE.clear()
     _GRID_CACHE[key] = (sensor, xy)
@@ -334,9 +330,9 @@ def chessboard_views(
         z = dist0 * rng.uniform(0.85, 1.15)
         tilt = rng.uniform(-max_tilt_deg, max_tilt_deg, 2)
         rot = Rotation.from_euler("xyz", [tilt[0], tilt[1], rng.uniform(-15, 15)], degrees=True)
-        # where the board centre goes in the image: anywhere in the central 50 % each way
-        u = rng.uniform(0.25, 0.75) * 2 * k[0, 2]
-        v = rng.uniform(0.25, 0.75) * 2 * k[1, 2]
+        # where the board centre goes in the image: within the central 30 % each way
+        u = rng.uniform(0.35, 0.65) * 2 * k[0, 2]
+        v = rng.uniform(0.35, 0.65) * 2 * k[1, 2]
         ray = np.array([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], 1.0])
         centre_cam = ray * z
         out.append(BoardPose(rot, centre_cam - rot.apply(board.centre_mm)))

@@ -159,7 +159,10 @@ class Placement:
         return out
 
     def scattered(
-        self, rng: np.random.Generator, sigma_mm: float, sigma_deg: float,
+        self,
+        rng: np.random.Generator,
+        sigma_mm: float,
+        sigma_deg: float,
         about_mm: ArrayLike | None = None,
     ) -> Placement:
         """This placement disturbed by a small random rigid motion (Gaussian, per axis) about the
@@ -205,8 +208,9 @@ class LowerArm:
 
     def rotation_at_deg(self, angle_deg: float) -> Rotation:
         """The arm's rotation (about its pivot axis) at ``angle_deg`` from its zero pose."""
-        sign = 1.0 if np.dot(np.cross(self.axis, self.zero_direction), self.up_direction) > 0 \
-            else -1.0
+        sign = (
+            1.0 if np.dot(np.cross(self.axis, self.zero_direction), self.up_direction) > 0 else -1.0
+        )
         return Rotation.from_rotvec(sign * np.radians(angle_deg) * self.axis)
 
     def pose_points_mm(self) -> dict[str, FloatArray]:
@@ -256,11 +260,14 @@ class VirtualPart:
         arm_pose_sigma_deg: float = 0.05,
         name: str = "part",
     ) -> None:
-        for nm, v in (("sigma_flange_mm", sigma_flange_mm), ("sigma_arm_mm", sigma_arm_mm),
-                      ("arm_radius_sigma_mm", arm_radius_sigma_mm),
-                      ("arm_axis_tilt_sigma_deg", arm_axis_tilt_sigma_deg),
-                      ("arm_pose_offset_max_deg", arm_pose_offset_max_deg),
-                      ("arm_pose_sigma_deg", arm_pose_sigma_deg)):
+        for nm, v in (
+            ("sigma_flange_mm", sigma_flange_mm),
+            ("sigma_arm_mm", sigma_arm_mm),
+            ("arm_radius_sigma_mm", arm_radius_sigma_mm),
+            ("arm_axis_tilt_sigma_deg", arm_axis_tilt_sigma_deg),
+            ("arm_pose_offset_max_deg", arm_pose_offset_max_deg),
+            ("arm_pose_sigma_deg", arm_pose_sigma_deg),
+        ):
             if not np.isfinite(v) or v < 0.0:
                 raise WorldError(f"{nm} must be finite and >= 0, got {v!r}")
         self.name = name
@@ -276,23 +283,38 @@ class VirtualPart:
             devs = {k: np.zeros(3) for k in FEATURE_IDS}
             for k, dev in deviations_mm.items():
                 if k not in FEATURE_IDS:
-                    raise WorldError(f"unknown feature {k!r} in deviations_mm; "
-                                     f"expected some of {', '.join(FEATURE_IDS)}")
+                    raise WorldError(
+                        f"unknown feature {k!r} in deviations_mm; "
+                        f"expected some of {', '.join(FEATURE_IDS)}"
+                    )
                 devs[k] = _vec3(dev, f"deviation of {k}")
         for k in ARM_IDS:
             if abs(float(devs[k][2])) > 1e-12:
-                raise WorldError(f"deviation of {k} must have z = 0: {k} is defined on the plane "
-                                 f"z = {ARM_PLANE_Z_MM} mm, got dz = {devs[k][2]!r}")
+                raise WorldError(
+                    f"deviation of {k} must have z = 0: {k} is defined on the plane "
+                    f"z = {ARM_PLANE_Z_MM} mm, got dz = {devs[k][2]!r}"
+                )
         self._deviations = devs
         self.arms: dict[str, LowerArm] = {
-            k: self._make_arm(k, rng, arm_radius_sigma_mm, arm_axis_tilt_sigma_deg,
-                              arm_pose_offset_max_deg, arm_pose_sigma_deg)
+            k: self._make_arm(
+                k,
+                rng,
+                arm_radius_sigma_mm,
+                arm_axis_tilt_sigma_deg,
+                arm_pose_offset_max_deg,
+                arm_pose_sigma_deg,
+            )
             for k in ARM_IDS
         }
 
     def _make_arm(
-        self, feature: str, rng: np.random.Generator | None, radius_sigma: float,
-        tilt_sigma_deg: float, offset_max_deg: float, pose_sigma_deg: float,
+        self,
+        feature: str,
+        rng: np.random.Generator | None,
+        radius_sigma: float,
+        tilt_sigma_deg: float,
+        offset_max_deg: float,
+        pose_sigma_deg: float,
     ) -> LowerArm:
         point = np.array(DESIGN_POINTS_MM[feature]) + self._deviations[feature]
         axis = np.array([1.0, 0.0, 0.0])
@@ -303,14 +325,23 @@ class VirtualPart:
             tilt = Rotation.from_rotvec(np.radians([0.0, *rng.normal(0.0, tilt_sigma_deg, 2)]))
             axis = _normalize(tilt.apply(axis))
             # The SCARA does not hit the design crossing exactly: the poses share an offset.
-            angles = angles + rng.uniform(-offset_max_deg, offset_max_deg) \
+            angles = (
+                angles
+                + rng.uniform(-offset_max_deg, offset_max_deg)
                 + rng.normal(0.0, pose_sigma_deg, size=3)
+            )
         outward = np.array([0.0, np.sign(point[1]), 0.0])
         w0 = _normalize(outward - np.dot(outward, axis) * axis)
         # The pivot is placed so that the arc passes through the true point at angle 0.
         pivot = point - radius * w0
-        return LowerArm(feature, pivot, axis, w0, float(radius),
-                        (float(angles[0]), float(angles[1]), float(angles[2])))
+        return LowerArm(
+            feature,
+            pivot,
+            axis,
+            w0,
+            float(radius),
+            (float(angles[0]), float(angles[1]), float(angles[2])),
+        )
 
     @property
     def deviations_mm(self) -> dict[str, FloatArray]:
@@ -338,16 +369,16 @@ class VirtualPart:
         down = np.array([0.0, 0.0, -1.0])
         ex = np.array([1.0, 0.0, 0.0])
         out: dict[str, FeatureSurface] = {
-            k: FeatureSurface(k, pts[k], down, ex, 40.0, FLANGE_HOLE_RADIUS_MM)
-            for k in FLANGE_IDS
+            k: FeatureSurface(k, pts[k], down, ex, 40.0, FLANGE_HOLE_RADIUS_MM) for k in FLANGE_IDS
         }
         for k in ARM_IDS:
             arm = self.arms[k]
             for i, ang in enumerate(arm.pose_angles_deg):
                 pid = f"{k}.{i + 1}"
                 rot = arm.rotation_at_deg(ang)
-                out[pid] = FeatureSurface(pid, pts[pid], _normalize(rot.apply(down)),
-                                          _normalize(rot.apply(ex)), 25.0)
+                out[pid] = FeatureSurface(
+                    pid, pts[pid], _normalize(rot.apply(down)), _normalize(rot.apply(ex)), 25.0
+                )
         return out
 
     @property
@@ -460,7 +491,8 @@ class World:
                 raise WorldError(f"{nm} must be finite and >= 0, got {v!r}")
         if self.installation_errors is None:
             self.installation_errors = InstallationErrors.random(
-                np.random.default_rng([self.seed, 0]), scale=self.error_scale)
+                np.random.default_rng([self.seed, 0]), scale=self.error_scale
+            )
         self.gantry = VirtualGantry(self.installation_errors)
         self.part = VirtualPart(seed=self.seed)
         self.golden = GoldenSample()
@@ -473,8 +505,9 @@ class World:
         r = self._rng if rng is None else rng
         nominal = item.nominal_placement
         centroid = nominal.apply(np.array(list(item.true_points_part_mm().values())).mean(0))
-        placement = nominal.scattered(r, self.placement_sigma_mm, self.placement_sigma_deg,
-                                      about_mm=centroid)
+        placement = nominal.scattered(
+            r, self.placement_sigma_mm, self.placement_sigma_deg, about_mm=centroid
+        )
         return Load(item, placement)
 
     @staticmethod
@@ -499,8 +532,9 @@ class World:
         stream. A noise of 0 gives exact readings."""
         r = self._rng if rng is None else rng
         p = np.asarray(points, dtype=float)
-        noisy = p + r.normal(0.0, self.sensor_noise_mm, size=p.shape) \
-            if self.sensor_noise_mm > 0 else p
+        noisy = (
+            p + r.normal(0.0, self.sensor_noise_mm, size=p.shape) if self.sensor_noise_mm > 0 else p
+        )
         return self.gantry.readings_for_point_mm(noisy)
 
     def raw_measurements(
@@ -525,8 +559,9 @@ class World:
             missing = [k for k in MEASURED_IDS if k not in readings]
             if missing:
                 raise WorldError(f"raw readings lack {', '.join(missing)}")
-            rows = [(k, readings[k]) for k in MEASURED_IDS] + \
-                [(k, v) for k, v in rows if k not in MEASURED_IDS]
+            rows = [(k, readings[k]) for k in MEASURED_IDS] + [
+                (k, v) for k, v in rows if k not in MEASURED_IDS
+            ]
         out = Path(path)
         with out.open("w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")

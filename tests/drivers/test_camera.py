@@ -57,8 +57,9 @@ def test_rendered_stripe_centre_matches_true_centre(feature: str, arm_pose: int)
     sensor = SensorTruth.random(np.random.default_rng(2))
     r = StripeRenderer(world, sensor, bit_depth=16)
     target = world.true_points_cell_mm(ld)[feature] + np.array([6.0, 1.5, 0.0])
-    res = r.render(_pose(world.gantry.readings_for_point_mm(target)), ld, arm_pose=arm_pose,
-                   noise=False)
+    res = r.render(
+        _pose(world.gantry.readings_for_point_mm(target)), ld, arm_pose=arm_pose, noise=False
+    )
     assert res.image.dtype == np.uint16 and res.image.shape == (1024, 1280)
     has = np.isfinite(res.centre_row)
     assert has.sum() > 300
@@ -86,9 +87,13 @@ def test_stripe_geometry_in_a_perfect_cell_crosses_the_flange_hole() -> None:
     np.testing.assert_allclose(pts[:, 1], readings[1], atol=1e-9)
     # reprojection of the sensor-frame points (sensor frame = cell frame shifted by the pose)
     rvec = sensor.camera_rotation.as_rotvec()
-    uv, _ = cv2.projectPoints((pts - readings).reshape(-1, 1, 3), rvec,
-                              sensor.camera_translation_mm, sensor.camera_matrix,
-                              sensor.dist_coeffs)
+    uv, _ = cv2.projectPoints(
+        (pts - readings).reshape(-1, 1, 3),
+        rvec,
+        sensor.camera_translation_mm,
+        sensor.camera_matrix,
+        sensor.dist_coeffs,
+    )
     np.testing.assert_allclose(uv[:, 0, 0], np.flatnonzero(has), atol=1e-6)
     np.testing.assert_allclose(uv[:, 0, 1], res.centre_row[has], atol=1e-6)
     # the hole leaves a gap of the chord's length; all lit points are off the hole
@@ -134,8 +139,12 @@ def test_noise_and_saturation_on_shiny_spots() -> None:
 
 def test_exposure_scales_the_signal() -> None:
     world, ld = _perfect_world()
-    r = StripeRenderer(world, SensorTruth.nominal(), bit_depth=16,
-                       settings=RenderSettings(shiny_spots_per_surface=0))
+    r = StripeRenderer(
+        world,
+        SensorTruth.nominal(),
+        bit_depth=16,
+        settings=RenderSettings(shiny_spots_per_surface=0),
+    )
     pose = _pose(world.true_points_cell_mm(ld)["P4"] + np.array([0.0, 12.0, 0.0]))
     a = r.render(pose, ld, exposure_us=250, noise=False)
     b = r.render(pose, ld, exposure_us=500, noise=False)

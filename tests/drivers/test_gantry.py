@@ -52,9 +52,14 @@ from drivers.sim.scara import SimScara
 
 SCALE = 40.0
 FAST = {
-    "request_timeout_s": 0.2, "connect_timeout_s": 0.3, "heartbeat_period_s": 0.02,
-    "watchdog_s": 0.3, "backoff_initial_s": 0.02, "backoff_max_s": 0.1,
-    "poll_period_s": 0.002, "ack_timeout_s": 0.3,
+    "request_timeout_s": 0.2,
+    "connect_timeout_s": 0.3,
+    "heartbeat_period_s": 0.02,
+    "watchdog_s": 0.3,
+    "backoff_initial_s": 0.02,
+    "backoff_max_s": 0.1,
+    "poll_period_s": 0.002,
+    "ack_timeout_s": 0.3,
 }
 TOL = 0.01
 
@@ -165,14 +170,22 @@ async def test_home_then_move_reads_back_truth(gantry: ModbusGantry, plc: SimPlc
     assert st_.homed and st_.in_position and st_.ready
     truth = plc.truth()
     assert abs(truth.x_mm) < TOL and abs(truth.y_mm) < TOL and abs(truth.z_mm) < TOL
-    targets = [(1234.567, 345.678, -456.789, 12.345), (10.0, 1999.0, -799.0, -179.0),
-               (2500.0, 0.0, 0.0, 180.0)]
+    targets = [
+        (1234.567, 345.678, -456.789, 12.345),
+        (10.0, 1999.0, -799.0, -179.0),
+        (2500.0, 0.0, 0.0, 180.0),
+    ]
     for x, y, z, r in targets:
         pos = await gantry.move_to(x, y, z, r)
         truth = plc.truth()
-        for got, true in ((pos.x_mm, truth.x_mm), (pos.y_mm, truth.y_mm),
-                          (pos.z_mm, truth.z_mm), (pos.r_deg, truth.r_deg),
-                          (pos.x1_mm, truth.x1_mm), (pos.x2_mm, truth.x2_mm)):
+        for got, true in (
+            (pos.x_mm, truth.x_mm),
+            (pos.y_mm, truth.y_mm),
+            (pos.z_mm, truth.z_mm),
+            (pos.r_deg, truth.r_deg),
+            (pos.x1_mm, truth.x1_mm),
+            (pos.x2_mm, truth.x2_mm),
+        ):
             assert abs(got - true) <= 0.0006  # counts of 0.001 rounded
         assert abs(truth.x_mm - x) < TOL and abs(truth.y_mm - y) < TOL
         assert abs(truth.z_mm - z) < TOL and abs(truth.r_deg - r) < TOL
@@ -183,9 +196,18 @@ async def test_home_then_move_reads_back_truth(gantry: ModbusGantry, plc: SimPlc
 
 async def test_soft_limit_refusal_sends_nothing(homed: ModbusGantry, plc: SimPlc) -> None:
     writes, log = plc.command_writes, list(plc.command_log)
-    bad = [(-0.001, 0, 0, 0), (2500.001, 0, 0, 0), (0, -1, 0, 0), (0, 2000.5, 0, 0),
-           (0, 0, 0.1, 0), (0, 0, -800.1, 0), (0, 0, 0, 180.01), (0, 0, 0, -181),
-           (float("nan"), 0, 0, 0), (0, float("inf"), 0, 0)]
+    bad = [
+        (-0.001, 0, 0, 0),
+        (2500.001, 0, 0, 0),
+        (0, -1, 0, 0),
+        (0, 2000.5, 0, 0),
+        (0, 0, 0.1, 0),
+        (0, 0, -800.1, 0),
+        (0, 0, 0, 180.01),
+        (0, 0, 0, -181),
+        (float("nan"), 0, 0, 0),
+        (0, float("inf"), 0, 0),
+    ]
     for target in bad:
         with pytest.raises(LimitError):
             await homed.move_to(*target)
@@ -230,8 +252,12 @@ async def test_status_never_in_position_when_not(homed: ModbusGantry, plc: SimPl
     task = asyncio.create_task(sampler())
     rng = np.random.default_rng(7)
     for _ in range(4):
-        target = (float(rng.uniform(0, 2500)), float(rng.uniform(0, 2000)),
-                  float(rng.uniform(-800, 0)), float(rng.uniform(-180, 180)))
+        target = (
+            float(rng.uniform(0, 2500)),
+            float(rng.uniform(0, 2000)),
+            float(rng.uniform(-800, 0)),
+            float(rng.uniform(-180, 180)),
+        )
         commanded.append(target)
         await homed.move_to(*target)
     stop.set()
@@ -240,8 +266,9 @@ async def test_status_never_in_position_when_not(homed: ModbusGantry, plc: SimPl
     assert len(moving) > 10, "the sampler saw the gantry move"
     for in_pos, pos in samples:
         if in_pos:
-            assert any(max(abs(a - b) for a, b in zip(pos, c, strict=True)) <= TOL
-                       for c in commanded), f"in position at {pos}, not a commanded target"
+            assert any(
+                max(abs(a - b) for a, b in zip(pos, c, strict=True)) <= TOL for c in commanded
+            ), f"in position at {pos}, not a commanded target"
 
 
 async def test_plc_in_position_window_too_wide_is_not_trusted(faults: FaultInjector) -> None:
@@ -297,21 +324,29 @@ async def test_toggle_alternates_and_echo_acknowledges(homed: ModbusGantry, plc:
     await homed.reset()
     await homed.move_to(20.0, 20.0, -20.0)
     words = [r.word for r in plc.command_log]
-    assert [w & 0xFF for w in words] == [Command.HOME, Command.MOVE_ABS, Command.STOP,
-                                         Command.RESET, Command.MOVE_ABS]
+    assert [w & 0xFF for w in words] == [
+        Command.HOME,
+        Command.MOVE_ABS,
+        Command.STOP,
+        Command.RESET,
+        Command.MOVE_ABS,
+    ]
     toggles = [bool(w & TOGGLE_BIT) for w in words]
     assert all(a != b for a, b in itertools.pairwise(toggles))
 
 
 async def test_raw_handshake_as_documented(plc: SimPlc) -> None:
     """The PLC side of the handshake, driven register by register with a plain client."""
-    client = AsyncModbusTcpClient(plc.host, port=plc.port, timeout=0.5, retries=0,
-                                  reconnect_delay=0)
+    client = AsyncModbusTcpClient(
+        plc.host, port=plc.port, timeout=0.5, retries=0, reconnect_delay=0
+    )
     assert await client.connect()
     try:
+
         async def status() -> object:
-            rr = await client.read_holding_registers(STATUS_ADDRESS, count=STATUS_COUNT,
-                                                     device_id=1)
+            rr = await client.read_holding_registers(
+                STATUS_ADDRESS, count=STATUS_COUNT, device_id=1
+            )
             return decode_gantry_status(rr.registers)
 
         await client.write_register(100, 4711, device_id=1)  # host heartbeat
@@ -325,8 +360,7 @@ async def test_raw_handshake_as_documented(plc: SimPlc) -> None:
         assert plc.command_log == []
         assert (await status()).header.cmd_echo == echo  # type: ignore[attr-defined]
         word = command_word(Command.HOME, not bool(echo & TOGGLE_BIT))
-        await client.write_registers(COMMAND_ADDRESS, CommandParams().registers(word),
-                                     device_id=1)
+        await client.write_registers(COMMAND_ADDRESS, CommandParams().registers(word), device_id=1)
         s1 = await status()
         h = s1.header  # type: ignore[attr-defined]
         assert h.cmd_echo == word and h.cmd_result == CommandResult.BUSY
@@ -396,8 +430,7 @@ async def test_plc_silent_times_out_and_recovers(
     await homed.move_to(10.0, 0.0, 0.0)
 
 
-async def test_axis_alarm_mid_move(homed: ModbusGantry, plc: SimPlc,
-                                   faults: FaultInjector) -> None:
+async def test_axis_alarm_mid_move(homed: ModbusGantry, plc: SimPlc, faults: FaultInjector) -> None:
     task = await start_long_move(homed, plc)
     faults.inject("axis_alarm")
     with pytest.raises(AxisAlarm) as exc:
@@ -508,8 +541,9 @@ async def test_skew_beyond_driver_limit(faults: FaultInjector) -> None:
 
 
 async def test_sim_in_background_thread(faults: FaultInjector) -> None:
-    with SimPlc(faults, time_scale=SCALE, heartbeat_period_s=0.02,
-                host_watchdog_s=0.25).run_in_thread() as runner:
+    with SimPlc(
+        faults, time_scale=SCALE, heartbeat_period_s=0.02, host_watchdog_s=0.25
+    ).run_in_thread() as runner:
         plc = runner.servers[0]
         assert isinstance(plc, SimPlc)
         g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
@@ -535,14 +569,21 @@ def test_default_timeout_is_the_contract_constant() -> None:
 
 # -- motion profiles (the simulator's physics) -------------------------------------------------
 
-LIMITS = (AxisLimits(1000.0, 2000.0), AxisLimits(800.0, 1500.0), AxisLimits(500.0, 1500.0),
-          AxisLimits(180.0, 720.0))
+LIMITS = (
+    AxisLimits(1000.0, 2000.0),
+    AxisLimits(800.0, 1500.0),
+    AxisLimits(500.0, 1500.0),
+    AxisLimits(180.0, 720.0),
+)
 coord = st.one_of(st.floats(-3000, 3000, allow_nan=False), st.integers(-3000, 3000).map(float))
 
 
 @settings(max_examples=60, deadline=None)
-@given(start=st.tuples(coord, coord, coord, coord), end=st.tuples(coord, coord, coord, coord),
-       scale=st.floats(0.05, 1.0))
+@given(
+    start=st.tuples(coord, coord, coord, coord),
+    end=st.tuples(coord, coord, coord, coord),
+    scale=st.floats(0.05, 1.0),
+)
 def test_synchronized_trapezoid_respects_limits(
     start: tuple[float, ...], end: tuple[float, ...], scale: float
 ) -> None:
@@ -563,21 +604,23 @@ def test_synchronized_trapezoid_respects_limits(
         acc = np.diff(v, axis=1) / dt
         assert np.all(np.abs(acc) <= a_max[:, None] * (1 + 1e-6) + 1e-6)
         # Position is the integral of velocity (trapezoid rule, to discretization error).
-        integral = np.concatenate([np.zeros((4, 1)), np.cumsum(
-            0.5 * (v[:, 1:] + v[:, :-1]) * dt, axis=1)], axis=1)
+        integral = np.concatenate(
+            [np.zeros((4, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt, axis=1)], axis=1
+        )
         np.testing.assert_allclose(p - p[:, :1], integral, atol=a_max.max() * dt * dt + 1e-6)
     moving = np.abs(np.subtract(end, start)) > 0
     assert np.all(plan.ends[moving] == pytest.approx(plan.duration))
 
 
 @settings(max_examples=40, deadline=None)
-@given(pos=st.tuples(coord, coord, coord, coord),
-       vel=st.tuples(*(st.floats(-1000, 1000) for _ in range(4))))
+@given(
+    pos=st.tuples(coord, coord, coord, coord),
+    vel=st.tuples(*(st.floats(-1000, 1000) for _ in range(4))),
+)
 def test_stop_brakes_at_max_deceleration(pos: tuple[float, ...], vel: tuple[float, ...]) -> None:
     plan = plan_stop(pos, vel, LIMITS, t0=0.0)
     a = np.array([lim.a_max for lim in LIMITS])
     v = np.array(vel)
-    np.testing.assert_allclose(plan.final, np.array(pos) + np.sign(v) * v * v / (2 * a),
-                               atol=1e-6)
+    np.testing.assert_allclose(plan.final, np.array(pos) + np.sign(v) * v * v / (2 * a), atol=1e-6)
     np.testing.assert_allclose(plan.ends, np.abs(v) / a)
     assert np.all(plan.state(plan.t_end)[1] == 0.0)

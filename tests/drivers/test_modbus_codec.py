@@ -55,7 +55,7 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "plc-register-map.md"
 def words_of(fmt: str, value: float) -> list[int]:
     """Registers of a big-endian packed value, high word first."""
     raw = struct.pack(fmt, value)
-    return [int.from_bytes(raw[i:i + 2], "big") for i in range(0, len(raw), 2)]
+    return [int.from_bytes(raw[i : i + 2], "big") for i in range(0, len(raw), 2)]
 
 
 @given(st.integers(-(2**31), 2**31 - 1))
@@ -91,8 +91,9 @@ def test_scaled_dint_resolution(value_mm: float) -> None:
     assert decode_fixed(encode_fixed(value_mm, "x_mm")) == counts / 1000
 
 
-@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), 2_147_484.0,
-                                   -2_147_484.0])
+@pytest.mark.parametrize(
+    "value", [float("nan"), float("inf"), -float("inf"), 2_147_484.0, -2_147_484.0]
+)
 def test_unrepresentable_values_are_limit_errors(value: float) -> None:
     with pytest.raises(LimitError, match="x_mm"):
         to_counts(value, "x_mm")
@@ -138,17 +139,24 @@ def test_command_block_layout() -> None:
 
 
 VALID = StatusHeader(
-    map_id=GANTRY_MAP_ID, map_version=MAP_VERSION, heartbeat=17,
-    bits=StatusBit.READY | StatusBit.HOMED | StatusBit.IN_POSITION | StatusBit.DOOR_CLOSED
+    map_id=GANTRY_MAP_ID,
+    map_version=MAP_VERSION,
+    heartbeat=17,
+    bits=StatusBit.READY
+    | StatusBit.HOMED
+    | StatusBit.IN_POSITION
+    | StatusBit.DOOR_CLOSED
     | StatusBit.HOST_LINK_OK,
-    alarm_code=0, cmd_echo=0x8002, cmd_result=CommandResult.DONE, cmd_reason=Reason.NONE,
+    alarm_code=0,
+    cmd_echo=0x8002,
+    cmd_result=CommandResult.DONE,
+    cmd_reason=Reason.NONE,
     host_heartbeat_echo=99,
 )
 
 
 def decode(h: StatusHeader) -> StatusHeader:
-    return decode_header(encode_header(h), map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS,
-                         what="test")
+    return decode_header(encode_header(h), map_id=GANTRY_MAP_ID, alarms=GANTRY_ALARMS, what="test")
 
 
 def test_valid_header_roundtrip() -> None:
@@ -166,8 +174,10 @@ BROKEN = [
     ("ESTOP without FAULT", dataclasses.replace(VALID, bits=B.ESTOP | B.DOOR_CLOSED)),
     ("HOMING without BUSY", dataclasses.replace(VALID, bits=B.HOMING | B.DOOR_CLOSED)),
     ("IN_POSITION without HOMED", dataclasses.replace(VALID, bits=B.IN_POSITION)),
-    ("IN_POSITION together with BUSY",
-     dataclasses.replace(VALID, bits=B.IN_POSITION | B.HOMED | B.BUSY)),
+    (
+        "IN_POSITION together with BUSY",
+        dataclasses.replace(VALID, bits=B.IN_POSITION | B.HOMED | B.BUSY),
+    ),
     ("READY with", dataclasses.replace(VALID, bits=B.READY | B.DOOR_CLOSED)),
     ("READY with", dataclasses.replace(VALID, bits=B.READY | B.HOST_LINK_OK)),
     ("READY with", dataclasses.replace(VALID, bits=VALID.bits | B.FAULT, alarm_code=101)),
@@ -186,8 +196,12 @@ def test_each_header_rule_is_enforced(message: str, header: StatusHeader) -> Non
 
 def test_raw_header_faults() -> None:
     words = encode_header(VALID)
-    for index, value, message in ((3, 0x8000, "reserved bits"), (6, 9, "out of range"),
-                                  (7, 77, "out of range"), (9, 1, "reserved register 9")):
+    for index, value, message in (
+        (3, 0x8000, "reserved bits"),
+        (6, 9, "out of range"),
+        (7, 77, "out of range"),
+        (9, 1, "reserved register 9"),
+    ):
         bad = list(words)
         bad[index] = value
         with pytest.raises(ProtocolError, match=message):

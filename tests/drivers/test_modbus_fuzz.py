@@ -68,11 +68,17 @@ def headers(draw: st.DrawFn, map_id: int, alarms: dict[int, AlarmInfo]) -> Statu
     host = draw(st.booleans())
     ready = not fault and door and host and not busy and draw(st.booleans())
     bits = StatusBit(0)
-    for on, bit in ((ready, StatusBit.READY), (busy, StatusBit.BUSY),
-                    (in_position, StatusBit.IN_POSITION), (homed, StatusBit.HOMED),
-                    (fault, StatusBit.FAULT), (estop, StatusBit.ESTOP),
-                    (door, StatusBit.DOOR_CLOSED), (host, StatusBit.HOST_LINK_OK),
-                    (homing, StatusBit.HOMING)):
+    for on, bit in (
+        (ready, StatusBit.READY),
+        (busy, StatusBit.BUSY),
+        (in_position, StatusBit.IN_POSITION),
+        (homed, StatusBit.HOMED),
+        (fault, StatusBit.FAULT),
+        (estop, StatusBit.ESTOP),
+        (door, StatusBit.DOOR_CLOSED),
+        (host, StatusBit.HOST_LINK_OK),
+        (homing, StatusBit.HOMING),
+    ):
         if on:
             bits |= bit
     result = draw(st.sampled_from(list(CommandResult)))
@@ -82,8 +88,14 @@ def headers(draw: st.DrawFn, map_id: int, alarms: dict[int, AlarmInfo]) -> Statu
     reason = draw(st.sampled_from([r for r in Reason if r])) if failed else Reason.NONE
     echo = command_word(draw(st.sampled_from(list(Command))), draw(st.booleans()))
     return StatusHeader(
-        map_id=map_id, map_version=MAP_VERSION, heartbeat=draw(word), bits=bits,
-        alarm_code=alarm, cmd_echo=echo, cmd_result=result, cmd_reason=reason,
+        map_id=map_id,
+        map_version=MAP_VERSION,
+        heartbeat=draw(word),
+        bits=bits,
+        alarm_code=alarm,
+        cmd_echo=echo,
+        cmd_result=result,
+        cmd_reason=reason,
         host_heartbeat_echo=draw(word),
     )
 
@@ -125,8 +137,9 @@ def check_invariants(frame: object) -> None:
         assert frame.pose_no in POSE_NAMES and h.has(StatusBit.IN_POSITION)
 
 
-def accepted_or_protocol_error(decoder: Decoder, encoder: Callable[[object], list[int]],
-                               words: list[int]) -> object | None:
+def accepted_or_protocol_error(
+    decoder: Decoder, encoder: Callable[[object], list[int]], words: list[int]
+) -> object | None:
     try:
         frame = decoder(words)
     except ProtocolError:
@@ -137,8 +150,10 @@ def accepted_or_protocol_error(decoder: Decoder, encoder: Callable[[object], lis
 
 
 @settings(max_examples=300)
-@given(index=st.integers(0, 1),
-       words=st.lists(st.one_of(word, st.integers(-5, 70000)), min_size=0, max_size=30))
+@given(
+    index=st.integers(0, 1),
+    words=st.lists(st.one_of(word, st.integers(-5, 70000)), min_size=0, max_size=30),
+)
 def test_random_words(index: int, words: list[int]) -> None:
     decoder, encoder = DECODERS[index]
     accepted_or_protocol_error(decoder, encoder, words)
@@ -237,8 +252,9 @@ class FakePlc:
                 reply, self.reply = self.reply, None
                 return self.scripted(tid, unit, reply)
             values = [self.regs.get(address + i, 0) for i in range(count)]
-            return mbap(tid, unit, struct.pack(">BB", 3, 2 * count)
-                        + struct.pack(f">{count}H", *values))
+            return mbap(
+                tid, unit, struct.pack(">BB", 3, 2 * count) + struct.pack(f">{count}H", *values)
+            )
         if fc == 6:
             address, value = struct.unpack(">HH", pdu[1:5])
             self.regs[address] = value
@@ -251,7 +267,8 @@ class FakePlc:
     def scripted(self, tid: int, unit: int, r: Reply) -> bytes:
         good_words = list(r.words)
         body = struct.pack(">BB", 3, 2 * len(good_words)) + struct.pack(
-            f">{len(good_words)}H", *good_words)
+            f">{len(good_words)}H", *good_words
+        )
         if r.kind == "words":
             return mbap(tid, unit, body)
         if r.kind == "garbage":
@@ -260,8 +277,9 @@ class FakePlc:
             return mbap(tid, unit, body)[: max(1, len(r.payload))]
         if r.kind == "short":  # a well-formed reply with fewer registers than asked for
             n = len(r.payload) % STATUS_COUNT
-            return mbap(tid, unit, struct.pack(">BB", 3, 2 * n)
-                        + struct.pack(f">{n}H", *good_words[:n]))
+            return mbap(
+                tid, unit, struct.pack(">BB", 3, 2 * n) + struct.pack(f">{n}H", *good_words[:n])
+            )
         if r.kind == "exception":
             return mbap(tid, unit, bytes([0x83, 1 + len(r.payload) % 11]))
         if r.kind == "wrong_tid":
@@ -280,22 +298,52 @@ def replies(draw: st.DrawFn) -> Reply:
     words = encode_gantry_status(frame)
     if draw(st.booleans()):
         words[draw(st.integers(0, STATUS_COUNT - 1))] = draw(word)
-    return Reply(kind=draw(st.sampled_from(KINDS)), payload=draw(st.binary(max_size=40)),
-                 words=tuple(words))
+    return Reply(
+        kind=draw(st.sampled_from(KINDS)), payload=draw(st.binary(max_size=40)), words=tuple(words)
+    )
 
 
-@settings(max_examples=30, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=30,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(reply=replies())
 async def test_malformed_replies_on_the_wire(reply: Reply) -> None:
-    healthy = decode_gantry_status(encode_gantry_status(GantryFrame(
-        StatusHeader(GANTRY_MAP_ID, MAP_VERSION, 1, StatusBit.DOOR_CLOSED, 0, 0,
-                     CommandResult.NONE, Reason.NONE, 0), 0, 0, 0, 0, 0, 0)))
+    healthy = decode_gantry_status(
+        encode_gantry_status(
+            GantryFrame(
+                StatusHeader(
+                    GANTRY_MAP_ID,
+                    MAP_VERSION,
+                    1,
+                    StatusBit.DOOR_CLOSED,
+                    0,
+                    0,
+                    CommandResult.NONE,
+                    Reason.NONE,
+                    0,
+                ),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+    )
     fake = FakePlc(encode_gantry_status(healthy))
     port = await fake.start()
     # 150 ms: short enough to keep the test fast, long enough for a loaded 2-core machine.
-    g = ModbusGantry("127.0.0.1", port, request_timeout_s=0.15, connect_timeout_s=0.5,
-                     heartbeat_period_s=0.5, watchdog_s=5.0)
+    g = ModbusGantry(
+        "127.0.0.1",
+        port,
+        request_timeout_s=0.15,
+        connect_timeout_s=0.5,
+        heartbeat_period_s=0.5,
+        watchdog_s=5.0,
+    )
     try:
         await g.connect(1.0)
         fake.reply = reply

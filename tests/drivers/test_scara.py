@@ -29,9 +29,14 @@ from drivers.sim.scara import DEFAULT_POSES, SimScara
 
 SCALE = 40.0
 FAST = {
-    "request_timeout_s": 0.2, "connect_timeout_s": 0.3, "heartbeat_period_s": 0.02,
-    "watchdog_s": 0.3, "backoff_initial_s": 0.02, "backoff_max_s": 0.1,
-    "poll_period_s": 0.002, "ack_timeout_s": 0.3,
+    "request_timeout_s": 0.2,
+    "connect_timeout_s": 0.3,
+    "heartbeat_period_s": 0.02,
+    "watchdog_s": 0.3,
+    "backoff_initial_s": 0.02,
+    "backoff_max_s": 0.1,
+    "poll_period_s": 0.002,
+    "ack_timeout_s": 0.3,
 }
 TOL = 0.01
 
@@ -122,8 +127,14 @@ async def test_bad_targets_send_nothing(homed: ModbusScara, sim: SimScara) -> No
     writes = sim.command_writes
     with pytest.raises(LimitError, match="unknown SCARA pose"):
         await homed.move_to_pose("P7.1")
-    for bad in ((131.0, 0.0, 0.0, 0.0), (0.0, -146.0, 0.0, 0.0), (0.0, 0.0, -0.5, 0.0),
-                (0.0, 0.0, 0.0, 361.0), (1.0, 2.0, 3.0), (float("nan"), 0.0, 0.0, 0.0)):
+    for bad in (
+        (131.0, 0.0, 0.0, 0.0),
+        (0.0, -146.0, 0.0, 0.0),
+        (0.0, 0.0, -0.5, 0.0),
+        (0.0, 0.0, 0.0, 361.0),
+        (1.0, 2.0, 3.0),
+        (float("nan"), 0.0, 0.0, 0.0),
+    ):
         with pytest.raises(LimitError):
             await homed.move_joints(bad)
     assert sim.command_writes == writes

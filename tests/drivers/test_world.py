@@ -44,12 +44,14 @@ def _circle(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.flo
     u, v = b - a, c - a
     w = np.cross(u, v)
     centre = a + (np.dot(v, v) * np.cross(w, u) + np.dot(u, u) * np.cross(v, w)) / (
-        2.0 * np.dot(w, w))
+        2.0 * np.dot(w, w)
+    )
     return centre, w / np.linalg.norm(w), float(np.linalg.norm(a - centre))
 
 
-def _circle_cut_z(p: NDArray[np.float64], z0: float, near: NDArray[np.float64]
-                  ) -> NDArray[np.float64]:
+def _circle_cut_z(
+    p: NDArray[np.float64], z0: float, near: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """The point of the circle through ``p`` on the plane z = z0 nearest to ``near``."""
     centre, n, r = _circle(p)
     e1 = (p[0] - centre) / r
@@ -113,16 +115,19 @@ def test_mechanics_carriages_beam_and_ram() -> None:
     np.testing.assert_allclose(a, np.column_stack([e.k_x1 * q[:, 0], 0 * q[:, 0], 0 * q[:, 0]]))
     # X2 carriage on its own rail: offset from its origin along its direction by k_x2 * x
     origin2 = np.array([0.0, e.rail_spacing_mm, 0.0]) + e.x2_origin_offset_mm
-    np.testing.assert_allclose(b - origin2, np.outer(e.k_x2 * q[:, 0], e.x2_direction),
-                               atol=1e-9)
+    np.testing.assert_allclose(b - origin2, np.outer(e.k_x2 * q[:, 0], e.x2_direction), atol=1e-9)
     # Y carriage on the straight beam A-B, at signed distance k_y*y - s_y from A
     beam = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
     np.testing.assert_allclose(np.linalg.norm(np.cross(c - a, beam), axis=1), 0.0, atol=1e-9)
-    np.testing.assert_allclose(np.sum((c - a) * beam, axis=1), e.k_y * q[:, 1] - e.s_y_mm,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        np.sum((c - a) * beam, axis=1), e.k_y * q[:, 1] - e.s_y_mm, atol=1e-9
+    )
     # tool point: along the ram from C, ram zero s_z below
-    np.testing.assert_allclose(p + e.s_z_mm * np.array([0, 0, 1.0]) - c,
-                               np.outer(e.k_z * q[:, 2], e.z_direction), atol=1e-9)
+    np.testing.assert_allclose(
+        p + e.s_z_mm * np.array([0, 0, 1.0]) - c,
+        np.outer(e.k_z * q[:, 2], e.z_direction),
+        atol=1e-9,
+    )
 
 
 def test_random_errors_have_realistic_magnitudes() -> None:
@@ -140,10 +145,14 @@ def test_paper_table3_directions_reproduce_its_angles() -> None:
     with (PAPER / "table3_parameters.csv").open() as fh:
         rows = {r[0]: r[1:4] for r in csv.reader(fh)}
     e = InstallationErrors.paper_table3()
-    np.testing.assert_allclose(np.degrees(np.arccos(e.z_direction)),
-                               [float(v) for v in rows["psi_deg"]], atol=2e-4)
-    np.testing.assert_allclose(np.degrees(np.arccos(e.x2_direction[1:])),
-                               [float(v) for v in rows["theta_deg"][1:]], atol=2e-4)
+    np.testing.assert_allclose(
+        np.degrees(np.arccos(e.z_direction)), [float(v) for v in rows["psi_deg"]], atol=2e-4
+    )
+    np.testing.assert_allclose(
+        np.degrees(np.arccos(e.x2_direction[1:])),
+        [float(v) for v in rows["theta_deg"][1:]],
+        atol=2e-4,
+    )
     np.testing.assert_allclose(e.x2_origin_offset_mm, [float(v) for v in rows["h_mm"]])
 
 

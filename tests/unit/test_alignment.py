@@ -172,8 +172,9 @@ def test_kabsch_is_invariant_to_a_rigid_motion_of_the_measurement(
     a = fit_kabsch(measured, design)
     b = fit_kabsch(motion.apply(measured), design)
     np.testing.assert_allclose(b.deviations_mm, a.deviations_mm, atol=1e-8)
-    np.testing.assert_allclose(b.transform.compose(motion).as_matrix(), a.transform.as_matrix(),
-                               atol=1e-8)
+    np.testing.assert_allclose(
+        b.transform.compose(motion).as_matrix(), a.transform.as_matrix(), atol=1e-8
+    )
 
 
 @pytest.mark.parametrize("mirror", [False, True])
@@ -191,8 +192,9 @@ def test_weighted_kabsch_matches_scipy_align_vectors(mirror: bool) -> None:
         mc, dc = wn @ measured, wn @ design
         rot, _ = Rotation.align_vectors(design - dc, measured - mc, weights=w)
         np.testing.assert_allclose(res.transform.rotation, rot.as_matrix(), atol=1e-8)
-        np.testing.assert_allclose(res.transform.translation_mm, dc - rot.as_matrix() @ mc,
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            res.transform.translation_mm, dc - rot.as_matrix() @ mc, atol=1e-6
+        )
         assert np.linalg.det(res.transform.rotation) == pytest.approx(1.0)
 
 
@@ -210,8 +212,9 @@ def test_zero_weights_drop_points() -> None:
 
 def test_kabsch_batch_matches_single_fits() -> None:
     rng = np.random.default_rng(13)
-    samples = np.stack([_random_rigid(rng).apply(D4 + rng.normal(size=(4, 3)) * 0.3)
-                        for _ in range(64)])
+    samples = np.stack(
+        [_random_rigid(rng).apply(D4 + rng.normal(size=(4, 3)) * 0.3) for _ in range(64)]
+    )
     samples[5, :, 2] *= -1.0  # a mirrored sample exercises the reflection guard in the batch
     rot, trans = kabsch_batch(samples, D4)
     assert rot.shape == (64, 3, 3) and trans.shape == (64, 3)
@@ -326,8 +329,9 @@ def test_minimax_beats_kabsch_and_is_a_local_optimum(seed: int) -> None:
     pose = LocalPose.around(m.transform, design)
     for scale in (1e-2, 1e-3, 1e-4):
         steps = rng.normal(size=(300, 6)) * scale
-        worst_gain = max(m.max_mm - _max_distance(pose.transform(x), measured, design)
-                         for x in steps)
+        worst_gain = max(
+            m.max_mm - _max_distance(pose.transform(x), measured, design) for x in steps
+        )
         assert worst_gain < 1e-8, (scale, worst_gain)
 
 
@@ -412,9 +416,11 @@ def test_fit_points_unknown_method() -> None:
         fit_points("lsq", M4, D4)
 
 
-@pytest.mark.parametrize("fit", [fit_kabsch, fit_simplex, fit_minimax,
-                                 lambda m, d: fit_rps(m, d, {0: "xyz", 1: "xz", 2: "z"})],
-                         ids=["kabsch", "simplex", "minimax", "rps"])
+@pytest.mark.parametrize(
+    "fit",
+    [fit_kabsch, fit_simplex, fit_minimax, lambda m, d: fit_rps(m, d, {0: "xyz", 1: "xz", 2: "z"})],
+    ids=["kabsch", "simplex", "minimax", "rps"],
+)
 @pytest.mark.parametrize(
     ("measured", "design", "match"),
     [

@@ -34,9 +34,21 @@ def calibration() -> tuple[Calibration, list[Placement]]:
     """A real calibration from simulated golden-sample data (two placements of 10 points)."""
     rng = np.random.default_rng(42)
     gantry = VirtualGantry(InstallationErrors.random(rng))
-    ref = np.array([[438, 318, -3], [438, -318, -3], [-622, -494, 93], [-622, 494, 93],
-                    [-15.3, -723.9, -78.2], [-15.3, 723.9, -78.2], [-15.3, -720, -29.4],
-                    [-15.3, 720, -29.4], [-15.3, -720, -127], [-15.3, 720, -127]], float)
+    ref = np.array(
+        [
+            [438, 318, -3],
+            [438, -318, -3],
+            [-622, -494, 93],
+            [-622, 494, 93],
+            [-15.3, -723.9, -78.2],
+            [-15.3, 723.9, -78.2],
+            [-15.3, -720, -29.4],
+            [-15.3, 720, -29.4],
+            [-15.3, -720, -127],
+            [-15.3, 720, -127],
+        ],
+        float,
+    )
     ids = tuple(f"G{i}" for i in range(len(ref)))
     placements = []
     for k in range(2):
@@ -89,7 +101,8 @@ def test_round_trip(calibration: tuple[Calibration, list[Placement]], tmp_path: 
 
 
 def test_unknown_sections_are_kept_and_checked(
-        calibration: tuple[Calibration, list[Placement]], tmp_path: Path) -> None:
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path
+) -> None:
     cal, _ = calibration
     doc = saved_doc(cal, tmp_path)
     doc["sensor"] = {"camera": {"fx_px": 1200.0}, "hand_eye": None}
@@ -106,24 +119,27 @@ def test_unknown_sections_are_kept_and_checked(
         load_calibration(path)
 
 
-def test_flipping_one_digit_is_refused(calibration: tuple[Calibration, list[Placement]],
-                                       tmp_path: Path) -> None:
+def test_flipping_one_digit_is_refused(
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path
+) -> None:
     cal, _ = calibration
     path = tmp_path / "cal.json"
     save_calibration(cal, path)
     text = path.read_text()
     key = text.index('"k_y": ') + len('"k_y": ')
     digit = next(i for i in range(key + 3, key + 12) if text[i].isdigit())
-    flipped = text[:digit] + str((int(text[digit]) + 1) % 10) + text[digit + 1:]
+    flipped = text[:digit] + str((int(text[digit]) + 1) % 10) + text[digit + 1 :]
     assert flipped != text
     path.write_text(flipped)
-    with pytest.raises(CalibrationFileError, match="checksum mismatch: the file is corrupt or "
-                                                   "was edited"):
+    with pytest.raises(
+        CalibrationFileError, match="checksum mismatch: the file is corrupt or was edited"
+    ):
         load_calibration(path)
 
 
-def test_truncated_file_is_refused(calibration: tuple[Calibration, list[Placement]],
-                                   tmp_path: Path) -> None:
+def test_truncated_file_is_refused(
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path
+) -> None:
     cal, _ = calibration
     path = tmp_path / "cal.json"
     save_calibration(cal, path)
@@ -185,8 +201,9 @@ def mutate(doc: dict[str, Any], change: str) -> None:
         ("bad-cosines", "gantry.parameters are invalid.*Z ram"),
     ],
 )
-def test_each_refusal_is_specific(calibration: tuple[Calibration, list[Placement]],
-                                  tmp_path: Path, change: str, message: str) -> None:
+def test_each_refusal_is_specific(
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path, change: str, message: str
+) -> None:
     """Content errors with a valid checksum (a buggy writer, not an edit) are still refused,
     each with its own message."""
     cal, _ = calibration
@@ -202,8 +219,9 @@ def test_each_refusal_is_specific(calibration: tuple[Calibration, list[Placement
     assert str(path) in str(info.value)
 
 
-def test_l0_mismatch_and_other_refusals(calibration: tuple[Calibration, list[Placement]],
-                                        tmp_path: Path) -> None:
+def test_l0_mismatch_and_other_refusals(
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path
+) -> None:
     cal, _ = calibration
     path = tmp_path / "cal.json"
     save_calibration(cal, path)
@@ -227,9 +245,11 @@ def test_l0_mismatch_and_other_refusals(calibration: tuple[Calibration, list[Pla
 
 
 def test_save_refuses_what_could_not_be_loaded(
-        calibration: tuple[Calibration, list[Placement]], tmp_path: Path) -> None:
+    calibration: tuple[Calibration, list[Placement]], tmp_path: Path
+) -> None:
     cal, _ = calibration
     from dataclasses import replace
+
     with pytest.raises(CalibrationFileError, match="non-finite"):
         save_calibration(replace(cal, sensor_noise_mm=math.inf), tmp_path / "x.json")
     with pytest.raises(CalibrationFileError, match="ISO 8601"):
@@ -271,4 +291,3 @@ def test_bundled_paper_table3_is_what_build_makes() -> None:
     assert any("scrambled" in n for n in cal.source["notes"])
     assert any("no uncertainties" in n for n in cal.source["notes"])
     assert isinstance(cal.gantry, GantryParameters)
-

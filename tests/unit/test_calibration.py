@@ -48,9 +48,20 @@ STRUCTURAL = ("h_y_mm", "h_z_mm", "cos_theta_y", "s_y_mm", "s_z_mm")
 def params_of(e: InstallationErrors) -> GantryParameters:
     h, d2, r = e.x2_origin_offset_mm, e.x2_direction, e.z_direction
     return GantryParameters(
-        h_x_mm=h[0], h_y_mm=h[1], h_z_mm=h[2], cos_theta_y=d2[1], cos_theta_z=d2[2],
-        cos_psi_x=r[0], cos_psi_y=r[1], s_y_mm=e.s_y_mm, s_z_mm=e.s_z_mm,
-        k_x1=e.k_x1, k_x2=e.k_x2, k_y=e.k_y, k_z=e.k_z, l0_mm=e.rail_spacing_mm,
+        h_x_mm=h[0],
+        h_y_mm=h[1],
+        h_z_mm=h[2],
+        cos_theta_y=d2[1],
+        cos_theta_z=d2[2],
+        cos_psi_x=r[0],
+        cos_psi_y=r[1],
+        s_y_mm=e.s_y_mm,
+        s_z_mm=e.s_z_mm,
+        k_x1=e.k_x1,
+        k_x2=e.k_x2,
+        k_y=e.k_y,
+        k_z=e.k_z,
+        l0_mm=e.rail_spacing_mm,
     )
 
 
@@ -85,33 +96,45 @@ def artifact_20() -> tuple[tuple[str, ...], FloatArray]:
 
 # The part frame is upside down in the cell (Table 4: cell z falls where design z rises).
 FLIP = Rotation.from_euler("x", 180.0, degrees=True)
-POSES = ((0.0, 0.0, 0.0, 0.0), (350.0, 80.0, -120.0, 12.0), (-300.0, -90.0, 150.0, -15.0),
-         (150.0, 40.0, 80.0, 6.0))
+POSES = (
+    (0.0, 0.0, 0.0, 0.0),
+    (350.0, 80.0, -120.0, 12.0),
+    (-300.0, -90.0, 150.0, -15.0),
+    (150.0, 40.0, 80.0, 6.0),
+)
 
 
-def placement(gantry: VirtualGantry, ids: tuple[str, ...], ref: FloatArray, offset: FloatArray,
-              rot: Rotation, rng: np.random.Generator, noise: float = NOISE_MM) -> Placement:
+def placement(
+    gantry: VirtualGantry,
+    ids: tuple[str, ...],
+    ref: FloatArray,
+    offset: FloatArray,
+    rot: Rotation,
+    rng: np.random.Generator,
+    noise: float = NOISE_MM,
+) -> Placement:
     cell = rot.apply(ref) + offset
     raw = gantry.readings_for_point_mm(cell) + rng.normal(0.0, noise, cell.shape)
     return Placement(ids, raw, ref)
 
 
-def golden_placements(gantry: VirtualGantry, rng: np.random.Generator, n: int
-                      ) -> list[Placement]:
+def golden_placements(gantry: VirtualGantry, rng: np.random.Generator, n: int) -> list[Placement]:
     ids, ref = golden_sample()
     out = []
     for dx, dy, dz, rz in POSES[:n]:
         rot = Rotation.from_euler("z", rz, degrees=True) * FLIP
-        out.append(placement(gantry, ids, ref, np.array([750.0 + dx, 700.0 + dy, 390.0 + dz]),
-                             rot, rng))
+        out.append(
+            placement(gantry, ids, ref, np.array([750.0 + dx, 700.0 + dy, 390.0 + dz]), rot, rng)
+        )
     return out
 
 
 def six_point_placement(gantry: VirtualGantry, rng: np.random.Generator) -> Placement:
     d = read_table("table1_design.csv")
     ids = tuple(d)
-    return placement(gantry, ids, np.array([d[i] for i in ids]),
-                     np.array([750.0, 700.0, 390.0]), FLIP, rng)
+    return placement(
+        gantry, ids, np.array([d[i] for i in ids]), np.array([750.0, 700.0, 390.0]), FLIP, rng
+    )
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +157,9 @@ def test_recovers_identifiable_parameters_within_3_sigma(truth: InstallationErro
     gantry = VirtualGantry(truth)
     true = params_of(truth)
     prior = GantryParameters.ideal().replace(**{n: getattr(true, n) for n in STRUCTURAL})
-    cal = calibrate_gantry(golden_placements(gantry, rng, 4), prior=prior, fixed=STRUCTURAL,
-                           sensor_noise_mm=NOISE_MM)
+    cal = calibrate_gantry(
+        golden_placements(gantry, rng, 4), prior=prior, fixed=STRUCTURAL, sensor_noise_mm=NOISE_MM
+    )
     assert cal.unidentifiable == ()
     assert set(cal.free) == set(PARAMETER_NAMES) - set(STRUCTURAL)
     assert cal.rank == len(cal.free)
@@ -144,8 +168,10 @@ def test_recovers_identifiable_parameters_within_3_sigma(truth: InstallationErro
         u = cal.standard_uncertainty[n]
         assert u is not None and u > 0.0
         z = (getattr(cal.parameters, n) - getattr(true, n)) / u
-        lines.append(f"{n:12s} est {getattr(cal.parameters, n): .7g} truth "
-                     f"{getattr(true, n): .7g} u {u:.2g} z {z:+.2f}")
+        lines.append(
+            f"{n:12s} est {getattr(cal.parameters, n): .7g} truth "
+            f"{getattr(true, n): .7g} u {u:.2g} z {z:+.2f}"
+        )
         assert abs(z) < 3.0, lines[-1]
     for n in STRUCTURAL:
         assert cal.standard_uncertainty[n] is None
@@ -157,13 +183,15 @@ def test_recovers_identifiable_parameters_within_3_sigma(truth: InstallationErro
     assert cal.rms_before_mm > 10.0 * cal.rms_after_mm
 
 
-def predicted_rigid_std(cal: GantryCalibration, raw: FloatArray, n_samples: int = 2000
-                        ) -> FloatArray:
+def predicted_rigid_std(
+    cal: GantryCalibration, raw: FloatArray, n_samples: int = 2000
+) -> FloatArray:
     """Per-point std (mm) of the compensated points' shape from the calibration covariance,
     by sampling the parameters and removing each sample's best rigid motion."""
     rng = np.random.default_rng(7)
-    samples = rng.multivariate_normal(cal.parameters.as_vector(), cal.covariance,
-                                      size=n_samples, method="eigh")
+    samples = rng.multivariate_normal(
+        cal.parameters.as_vector(), cal.covariance, size=n_samples, method="eigh"
+    )
     nominal = compensate(raw, cal.parameters)
     comp = compensate_array(raw, samples[:, None, :])
     rot, trans = kabsch_batch(comp, nominal)
@@ -188,14 +216,15 @@ def test_auto_fix_then_fresh_points_match_truth(truth: InstallationErrors) -> No
     err_cal = np.linalg.norm(rigid_error(compensate(raw, cal.parameters), cell), axis=1)
     err_raw = np.linalg.norm(rigid_error(raw, cell), axis=1)
     sd = predicted_rigid_std(cal, raw)
-    print(f"\nfresh points: uncompensated max {err_raw.max():.4f} mm, calibrated max "
-          f"{err_cal.max():.4f} mm, predicted std max {sd.max():.4f} mm")
+    print(
+        f"\nfresh points: uncompensated max {err_raw.max():.4f} mm, calibrated max "
+        f"{err_cal.max():.4f} mm, predicted std max {sd.max():.4f} mm"
+    )
     assert np.all(err_cal < 4.0 * sd + 1e-4)
     assert err_cal.max() < 0.1 * err_raw.max()
 
 
-def test_single_placement_of_six_points_reports_unidentifiable(truth: InstallationErrors
-                                                              ) -> None:
+def test_single_placement_of_six_points_reports_unidentifiable(truth: InstallationErrors) -> None:
     rng = np.random.default_rng(3)
     single = [six_point_placement(VirtualGantry(truth), rng)]
     cal = calibrate_gantry(single, sensor_noise_mm=NOISE_MM)
@@ -208,7 +237,8 @@ def test_single_placement_of_six_points_reports_unidentifiable(truth: Installati
     assert rep.threshold == pytest.approx(DEFAULT_RANK_RTOL * rep.singular_values[0])
     assert cal.condition_number > 1.0 / DEFAULT_RANK_RTOL
     assert cal.condition_number == pytest.approx(
-        rep.singular_values[0] / rep.singular_values[-1], rel=1e-9)
+        rep.singular_values[0] / rep.singular_values[-1], rel=1e-9
+    )
     for n in cal.unidentifiable:
         assert rep.null_space_participation[n] > 0.5 or n in ("h_z_mm", "cos_psi_y")
     for n in cal.free:  # cos_psi_y shares the rotation-like combination with h_z
@@ -220,8 +250,7 @@ def test_single_placement_of_six_points_reports_unidentifiable(truth: Installati
         calibrate_gantry(single, sensor_noise_mm=NOISE_MM, auto_fix=False)
 
 
-def test_more_placements_and_an_artifact_shrink_uncertainties(truth: InstallationErrors
-                                                             ) -> None:
+def test_more_placements_and_an_artifact_shrink_uncertainties(truth: InstallationErrors) -> None:
     """More data identify the same eight combinations (no data with unknown placements can
     identify the structural five) but several times better."""
     rng = np.random.default_rng(4)
@@ -229,9 +258,17 @@ def test_more_placements_and_an_artifact_shrink_uncertainties(truth: Installatio
     one = calibrate_gantry([six_point_placement(gantry, rng)], sensor_noise_mm=NOISE_MM)
     four = calibrate_gantry(golden_placements(gantry, rng, 4), sensor_noise_mm=NOISE_MM)
     ids, ref = artifact_20()
-    arts = [placement(gantry, ids, ref, np.array([1000.0, 750.0, 100.0 * k]),
-                      Rotation.from_euler("xyz", [5.0 * k, -4.0 * k, 10.0 * k], degrees=True),
-                      rng) for k in range(3)]
+    arts = [
+        placement(
+            gantry,
+            ids,
+            ref,
+            np.array([1000.0, 750.0, 100.0 * k]),
+            Rotation.from_euler("xyz", [5.0 * k, -4.0 * k, 10.0 * k], degrees=True),
+            rng,
+        )
+        for k in range(3)
+    ]
     art = calibrate_gantry(arts, sensor_noise_mm=NOISE_MM)
     rows = []
     for n in one.free:
@@ -252,16 +289,30 @@ def test_flat_artifact_needs_tilted_placements(truth: InstallationErrors) -> Non
     ids, ref = artifact_20()
     flat = ref * np.array([1.0, 1.0, 0.0])
     one = [placement(gantry, ids, flat, np.array([1000.0, 750.0, 0.0]), Rotation.identity(), rng)]
-    tilted = [placement(gantry, ids, flat, np.array([1000.0, 750.0, z]),
-                        Rotation.from_euler("xy", [a, b], degrees=True), rng)
-              for z, a, b in ((0.0, 0.0, 0.0), (200.0, 15.0, 0.0), (-200.0, 0.0, 15.0),
-                              (100.0, -10.0, -10.0))]
+    tilted = [
+        placement(
+            gantry,
+            ids,
+            flat,
+            np.array([1000.0, 750.0, z]),
+            Rotation.from_euler("xy", [a, b], degrees=True),
+            rng,
+        )
+        for z, a, b in (
+            (0.0, 0.0, 0.0),
+            (200.0, 15.0, 0.0),
+            (-200.0, 0.0, 15.0),
+            (100.0, -10.0, -10.0),
+        )
+    ]
     ideal = GantryParameters.ideal()
     rep_one = identifiability(one, ideal, sensor_noise_mm=NOISE_MM)
     rep_tilted = identifiability(tilted, ideal, sensor_noise_mm=NOISE_MM)
-    print(f"\nflat plate x1: rank {rep_one.rank}, unidentifiable {rep_one.unidentifiable}"
-          f"\nflat plate tilted x4: rank {rep_tilted.rank}, unidentifiable "
-          f"{rep_tilted.unidentifiable}")
+    print(
+        f"\nflat plate x1: rank {rep_one.rank}, unidentifiable {rep_one.unidentifiable}"
+        f"\nflat plate tilted x4: rank {rep_tilted.rank}, unidentifiable "
+        f"{rep_tilted.unidentifiable}"
+    )
     assert {"cos_psi_x", "cos_psi_y", "k_z"} <= set(rep_one.unidentifiable)
     assert rep_tilted.rank > rep_one.rank
     assert not {"cos_psi_x", "k_z"} & set(rep_tilted.unidentifiable)
@@ -294,7 +345,8 @@ def test_bad_calibration_input_is_refused(truth: InstallationErrors) -> None:
         Placement.from_points({"X": [0, 0, 0], "P1": [1, 2, 3]}, {"P1": [1, 2, 3]})
     matched = Placement.from_points(
         {i: p.raw_mm[k] for k, i in enumerate(p.ids)},
-        {**{i: p.reference_mm[k] for k, i in enumerate(p.ids)}, "spare": [0.0, 0.0, 0.0]})
+        {**{i: p.reference_mm[k] for k, i in enumerate(p.ids)}, "spare": [0.0, 0.0, 0.0]},
+    )
     assert matched.ids == p.ids and np.array_equal(matched.reference_mm, p.reference_mm)
 
 
@@ -309,21 +361,34 @@ def test_least_squares_beats_the_papers_monte_carlo_search(truth: InstallationEr
     prior = GantryParameters.ideal().replace(**{n: getattr(true, n) for n in STRUCTURAL})
     for n, (lo, hi) in DEFAULT_BOUNDS.items():  # the search box must hold the truth
         assert lo < getattr(true, n) < hi, n
-    mc = calibrate_gantry_monte_carlo(data, n_samples=20000, bounds=DEFAULT_BOUNDS,
-                                      rng=np.random.default_rng(9), prior=prior,
-                                      sensor_noise_mm=NOISE_MM)
+    mc = calibrate_gantry_monte_carlo(
+        data,
+        n_samples=20000,
+        bounds=DEFAULT_BOUNDS,
+        rng=np.random.default_rng(9),
+        prior=prior,
+        sensor_noise_mm=NOISE_MM,
+    )
     ls = calibrate_gantry(data, prior=prior, fixed=STRUCTURAL, sensor_noise_mm=NOISE_MM)
     assert mc.method == "monte-carlo" and ls.method == "least-squares"
     assert set(mc.free) == set(DEFAULT_BOUNDS) == set(ls.free)
 
     def distance(c: GantryCalibration) -> float:
-        return float(np.sqrt(sum(((getattr(c.parameters, n) - getattr(true, n))
-                                  / TYPICAL_MAGNITUDE[n]) ** 2 for n in DEFAULT_BOUNDS)))
+        return float(
+            np.sqrt(
+                sum(
+                    ((getattr(c.parameters, n) - getattr(true, n)) / TYPICAL_MAGNITUDE[n]) ** 2
+                    for n in DEFAULT_BOUNDS
+                )
+            )
+        )
 
-    print(f"\nMonte Carlo (20000 samples): rms after {mc.rms_after_mm:.4f} mm, parameter "
-          f"distance {distance(mc):.3f} typical units"
-          f"\nleast squares:               rms after {ls.rms_after_mm:.4f} mm, parameter "
-          f"distance {distance(ls):.3f} typical units")
+    print(
+        f"\nMonte Carlo (20000 samples): rms after {mc.rms_after_mm:.4f} mm, parameter "
+        f"distance {distance(mc):.3f} typical units"
+        f"\nleast squares:               rms after {ls.rms_after_mm:.4f} mm, parameter "
+        f"distance {distance(ls):.3f} typical units"
+    )
     assert ls.rms_after_mm < mc.rms_after_mm
     assert distance(ls) < distance(mc)
     # the search itself improves on the ideal model, and its covariance is inflated by its
@@ -335,31 +400,36 @@ def test_least_squares_beats_the_papers_monte_carlo_search(truth: InstallationEr
 def test_monte_carlo_is_deterministic_and_chunking_invariant(truth: InstallationErrors) -> None:
     rng = np.random.default_rng(10)
     data = golden_placements(VirtualGantry(truth), rng, 2)
-    a = calibrate_gantry_monte_carlo(data, n_samples=3000, bounds=None,
-                                     rng=np.random.default_rng(1), chunk_size=3000)
-    b = calibrate_gantry_monte_carlo(data, n_samples=3000, bounds=None,
-                                     rng=np.random.default_rng(1), chunk_size=3000)
+    a = calibrate_gantry_monte_carlo(
+        data, n_samples=3000, bounds=None, rng=np.random.default_rng(1), chunk_size=3000
+    )
+    b = calibrate_gantry_monte_carlo(
+        data, n_samples=3000, bounds=None, rng=np.random.default_rng(1), chunk_size=3000
+    )
     assert a.parameters == b.parameters
     with pytest.raises(CalibrationError, match="unknown gantry parameter"):
-        calibrate_gantry_monte_carlo(data, n_samples=10, bounds={"nope": (0, 1)},
-                                     rng=np.random.default_rng(1))
+        calibrate_gantry_monte_carlo(
+            data, n_samples=10, bounds={"nope": (0, 1)}, rng=np.random.default_rng(1)
+        )
     with pytest.raises(CalibrationError, match="low < high"):
-        calibrate_gantry_monte_carlo(data, n_samples=10, bounds={"k_x1": (1.0, 1.0)},
-                                     rng=np.random.default_rng(1))
+        calibrate_gantry_monte_carlo(
+            data, n_samples=10, bounds={"k_x1": (1.0, 1.0)}, rng=np.random.default_rng(1)
+        )
     with pytest.raises(CalibrationError, match="n_samples"):
-        calibrate_gantry_monte_carlo(data, n_samples=0, bounds=None,
-                                     rng=np.random.default_rng(1))
+        calibrate_gantry_monte_carlo(data, n_samples=0, bounds=None, rng=np.random.default_rng(1))
 
 
 def test_monte_carlo_over_unidentifiable_parameters_gives_them_no_uncertainty(
-        truth: InstallationErrors) -> None:
+    truth: InstallationErrors,
+) -> None:
     """Like the paper, searching S_y and S_z: their drawn values are arbitrary, so they are
     reported unidentifiable without an uncertainty."""
     rng = np.random.default_rng(11)
     data = golden_placements(VirtualGantry(truth), rng, 2)
     bounds = {**DEFAULT_BOUNDS, "s_y_mm": (0.0, 400.0), "s_z_mm": (0.0, 50.0)}
-    mc = calibrate_gantry_monte_carlo(data, n_samples=2000, bounds=bounds,
-                                      rng=np.random.default_rng(2), sensor_noise_mm=NOISE_MM)
+    mc = calibrate_gantry_monte_carlo(
+        data, n_samples=2000, bounds=bounds, rng=np.random.default_rng(2), sensor_noise_mm=NOISE_MM
+    )
     assert {"s_y_mm", "s_z_mm"} <= set(mc.unidentifiable)
     assert mc.standard_uncertainty["s_y_mm"] is None
     assert mc.standard_uncertainty["s_z_mm"] is None
@@ -385,8 +455,9 @@ def test_paper_table3_on_table4(truth: InstallationErrors) -> None:
     lines = []
     for label, pts in (("without", raw), ("with paper-table3", comp)):
         by_id = dict(zip(ids, pts, strict=True))
-        fit = fit_kabsch(np.array([by_id[i] for i in flange]),
-                         np.array([design[i] for i in flange]))
+        fit = fit_kabsch(
+            np.array([by_id[i] for i in flange]), np.array([design[i] for i in flange])
+        )
         t = fit.transform
         devs = {i: fit.deviations_mm[k] for k, i in enumerate(flange)}
         for arm in ("P5", "P6"):
@@ -394,6 +465,8 @@ def test_paper_table3_on_table4(truth: InstallationErrors) -> None:
             p = lower_arm_point(p1, p2, p3, float(design[arm][2]), design[arm])
             devs[arm] = p - design[arm]
         worst = max(float(np.abs(d).max()) for d in devs.values())
-        lines.append(f"{label}: max |deviation| {worst:.3f} mm; " + "; ".join(
-            f"{i} {np.array2string(d, precision=3)}" for i, d in devs.items()))
+        lines.append(
+            f"{label}: max |deviation| {worst:.3f} mm; "
+            + "; ".join(f"{i} {np.array2string(d, precision=3)}" for i, d in devs.items())
+        )
     print("\nTable 4, Kabsch on P1-P4:\n" + "\n".join(lines))

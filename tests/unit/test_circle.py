@@ -136,14 +136,16 @@ def test_horizontal_circle_is_refused() -> None:
 def test_known_vertical_circle_crossings_and_tangent() -> None:
     # Circle in the x-z plane, centre (0, 0, 0), radius 5; z = 3 crosses at x = +-4.
     c = circle_through_points([5, 0, 0], [0, 0, 5], [-5, 0, 0])
-    np.testing.assert_allclose(circle_plane_z_intersection(c, 3.0, [10, 0, 3]), [4, 0, 3],
-                               atol=1e-12)
-    np.testing.assert_allclose(circle_plane_z_intersection(c, 3.0, [-10, 0, 3]), [-4, 0, 3],
-                               atol=1e-12)
-    np.testing.assert_allclose(circle_plane_z_intersection(c, 5.0, [1, 0, 0]), [0, 0, 5],
-                               atol=1e-6)
-    np.testing.assert_allclose(lower_arm_point([5, 0, 0], [0, 0, 5], [-5, 0, 0], -3.0, [9, 9, 0]),
-                               [4, 0, -3], atol=1e-12)
+    np.testing.assert_allclose(
+        circle_plane_z_intersection(c, 3.0, [10, 0, 3]), [4, 0, 3], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        circle_plane_z_intersection(c, 3.0, [-10, 0, 3]), [-4, 0, 3], atol=1e-12
+    )
+    np.testing.assert_allclose(circle_plane_z_intersection(c, 5.0, [1, 0, 0]), [0, 0, 5], atol=1e-6)
+    np.testing.assert_allclose(
+        lower_arm_point([5, 0, 0], [0, 0, 5], [-5, 0, 0], -3.0, [9, 9, 0]), [4, 0, -3], atol=1e-12
+    )
 
 
 def test_bad_arguments() -> None:
@@ -172,8 +174,10 @@ def _batch_case(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(normal, e1)
     phis = rng.uniform(0, 2 * np.pi, size=(3, n))
-    pts = [center + radius[:, None] * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2)
-           for ph in phis]
+    pts = [
+        center + radius[:, None] * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2)
+        for ph in phis
+    ]
     z = 10.0
     nominal = center + rng.normal(size=(n, 3)) * 50.0
     return pts[0], pts[1], pts[2], np.full(n, z), nominal

@@ -23,23 +23,23 @@ from cellctl.evaluation.decision import (
     ("d", "t", "u", "expected"),
     [
         (0.0, 0.5, 0.1, "ok"),
-        (0.4, 0.5, 0.1, "ok"),          # |d| = T - U: conformance zone is closed
+        (0.4, 0.5, 0.1, "ok"),  # |d| = T - U: conformance zone is closed
         (-0.4, 0.5, 0.1, "ok"),
         (0.41, 0.5, 0.1, "uncertain"),
         (0.5, 0.5, 0.1, "uncertain"),
-        (0.6, 0.5, 0.1, "uncertain"),    # |d| = T + U: not proven outside
+        (0.6, 0.5, 0.1, "uncertain"),  # |d| = T + U: not proven outside
         (0.61, 0.5, 0.1, "out"),
         (-0.61, 0.5, 0.1, "out"),
-        (0.5, 0.5, 0.0, "ok"),           # U = 0: the bare tolerance
+        (0.5, 0.5, 0.0, "ok"),  # U = 0: the bare tolerance
         (0.5000001, 0.5, 0.0, "out"),
-        (0.0, 0.1, 0.2, "uncertain"),    # U > T: conformance can never be proven
+        (0.0, 0.1, 0.2, "uncertain"),  # U > T: conformance can never be proven
         (0.31, 0.1, 0.2, "out"),
         (math.nan, 0.5, 0.1, "uncertain"),
         (0.0, 0.5, math.nan, "uncertain"),
         (0.0, 0.5, math.inf, "uncertain"),
         (math.inf, 0.5, 0.1, "uncertain"),
-        (0.0, -0.5, 0.0, "uncertain"),   # invalid tolerance proves nothing
-        (0.0, 0.5, -0.1, "uncertain"),   # invalid uncertainty proves nothing
+        (0.0, -0.5, 0.0, "uncertain"),  # invalid tolerance proves nothing
+        (0.0, 0.5, -0.1, "uncertain"),  # invalid uncertainty proves nothing
     ],
 )
 def test_classify_zones(d: float, t: float, u: float, expected: str) -> None:
@@ -59,8 +59,12 @@ def test_feature_status_priority() -> None:
     assert feature_status(["ok", "bogus", "ok"]) == "uncertain"
 
 
-def _part(dev: list[list[float]], unc: float = 0.05, tol: float = 0.5) -> tuple[
-    np.ndarray, np.ndarray, np.ndarray,
+def _part(
+    dev: list[list[float]], unc: float = 0.05, tol: float = 0.5
+) -> tuple[
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
 ]:
     d = np.array(dev, dtype=float)
     return d, np.full_like(d, tol), np.full_like(d, unc)
@@ -104,17 +108,21 @@ def test_incomplete_or_non_finite_results_never_accept() -> None:
 def test_a_part_decision_cannot_be_built_to_accept_the_unproven() -> None:
     status = np.array([["ok"] * 3])
     with pytest.raises(AssertionError):
-        PartDecision("accept", status, ("ok",), "accept", all_finite=False, complete=True,
-                     reasons=())
+        PartDecision(
+            "accept", status, ("ok",), "accept", all_finite=False, complete=True, reasons=()
+        )
     with pytest.raises(AssertionError):
-        PartDecision("accept", status, ("out",), "accept", all_finite=True, complete=True,
-                     reasons=())
+        PartDecision(
+            "accept", status, ("out",), "accept", all_finite=True, complete=True, reasons=()
+        )
     with pytest.raises(AssertionError):
-        PartDecision("accept", status, ("uncertain",), "reject", all_finite=True,
-                     complete=True, reasons=())
+        PartDecision(
+            "accept", status, ("uncertain",), "reject", all_finite=True, complete=True, reasons=()
+        )
     with pytest.raises(AssertionError):
-        PartDecision("accept", status, ("ok",), "reject", all_finite=True, complete=False,
-                     reasons=())
+        PartDecision(
+            "accept", status, ("ok",), "reject", all_finite=True, complete=False, reasons=()
+        )
 
 
 values = st.one_of(
@@ -130,14 +138,26 @@ values = st.one_of(
     policy=st.sampled_from(["reject", "accept"]),
 )
 def test_property_decision_is_consistent_with_the_characteristics(
-    n: int, data: st.DataObject, policy: str,
+    n: int,
+    data: st.DataObject,
+    policy: str,
 ) -> None:
     shape = (n, 3)
     d = data.draw(hnp.arrays(np.float64, shape, elements=values))
-    t = data.draw(hnp.arrays(np.float64, shape, elements=st.one_of(
-        st.floats(min_value=-0.1, max_value=2.0), st.just(math.nan))))
-    u = data.draw(hnp.arrays(np.float64, shape, elements=st.one_of(
-        st.floats(min_value=-0.1, max_value=1.0), st.just(math.inf))))
+    t = data.draw(
+        hnp.arrays(
+            np.float64,
+            shape,
+            elements=st.one_of(st.floats(min_value=-0.1, max_value=2.0), st.just(math.nan)),
+        )
+    )
+    u = data.draw(
+        hnp.arrays(
+            np.float64,
+            shape,
+            elements=st.one_of(st.floats(min_value=-0.1, max_value=1.0), st.just(math.inf)),
+        )
+    )
     res = decide_part(d, t, u, policy=policy)
     status = classify(d, t, u)
     finite = np.isfinite(d).all() and np.isfinite(t).all() and np.isfinite(u).all()

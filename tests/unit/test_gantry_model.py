@@ -38,9 +38,20 @@ def params_of(e: InstallationErrors) -> GantryParameters:
     """The model parameters that describe the simulator's installation errors."""
     h, d2, r = e.x2_origin_offset_mm, e.x2_direction, e.z_direction
     return GantryParameters(
-        h_x_mm=h[0], h_y_mm=h[1], h_z_mm=h[2], cos_theta_y=d2[1], cos_theta_z=d2[2],
-        cos_psi_x=r[0], cos_psi_y=r[1], s_y_mm=e.s_y_mm, s_z_mm=e.s_z_mm,
-        k_x1=e.k_x1, k_x2=e.k_x2, k_y=e.k_y, k_z=e.k_z, l0_mm=e.rail_spacing_mm,
+        h_x_mm=h[0],
+        h_y_mm=h[1],
+        h_z_mm=h[2],
+        cos_theta_y=d2[1],
+        cos_theta_z=d2[2],
+        cos_psi_x=r[0],
+        cos_psi_y=r[1],
+        s_y_mm=e.s_y_mm,
+        s_z_mm=e.s_z_mm,
+        k_x1=e.k_x1,
+        k_x2=e.k_x2,
+        k_y=e.k_y,
+        k_z=e.k_z,
+        l0_mm=e.rail_spacing_mm,
     )
 
 
@@ -48,23 +59,32 @@ def table3() -> dict[str, list[float]]:
     with (PAPER / "table3_parameters.csv").open() as f:
         rows = {r["parameter"]: r for r in csv.DictReader(f)}
     out = {k: [float(rows[k][a]) for a in "xyz" if rows[k][a]] for k in rows}
-    out["ball_screw_printed_order"].append(float(rows["ball_screw_printed_order"]["note"].split()[0]))
+    out["ball_screw_printed_order"].append(
+        float(rows["ball_screw_printed_order"]["note"].split()[0])
+    )
     return out
 
 
 def paper_params() -> GantryParameters:
     t = table3()
     return GantryParameters.from_paper_angles(
-        t["h_mm"], t["theta_deg"][:2], t["psi_deg"][:2], t["s_mm"][0], t["s_mm"][1],
-        t["ball_screw_printed_order"])
+        t["h_mm"],
+        t["theta_deg"][:2],
+        t["psi_deg"][:2],
+        t["s_mm"][0],
+        t["s_mm"][1],
+        t["ball_screw_printed_order"],
+    )
 
 
 def test_ideal_is_identity() -> None:
     rng = np.random.default_rng(0)
     raw = rng.uniform(LOW, HIGH, size=(200, 3))
     ideal = GantryParameters.ideal()
-    assert np.array_equal(compensate(raw, ideal), raw) or \
-        np.abs(compensate(raw, ideal) - raw).max() < 1e-12
+    assert (
+        np.array_equal(compensate(raw, ideal), raw)
+        or np.abs(compensate(raw, ideal) - raw).max() < 1e-12
+    )
     assert np.abs(uncompensate(raw, ideal) - raw).max() < 1e-12
     assert ideal.as_vector().shape == (N_PARAMETERS,)
 
@@ -124,8 +144,11 @@ def test_eq2_to_eq5_as_printed_for_the_beam() -> None:
     x1, x2 = p.k_x1 * raw[:, 0], p.k_x2 * raw[:, 0]
     yy = p.k_y * raw[:, 1] - p.s_y_mm
     u = p.x2_direction()
-    length = np.sqrt((p.h_x_mm + x2 * u[0] - x1) ** 2 + (L0_MM + p.h_y_mm + x2 * u[1]) ** 2
-                + (p.h_z_mm + x2 * u[2]) ** 2)
+    length = np.sqrt(
+        (p.h_x_mm + x2 * u[0] - x1) ** 2
+        + (L0_MM + p.h_y_mm + x2 * u[1]) ** 2
+        + (p.h_z_mm + x2 * u[2]) ** 2
+    )
     x = ((p.h_x_mm + x2 * u[0]) * yy + x1 * (length - yy)) / length
     y = (L0_MM + p.h_y_mm + x2 * u[1]) * yy / length
     z = (p.h_z_mm + x2 * u[2]) * yy / length
@@ -140,8 +163,9 @@ def test_compensate_array_broadcasts_parameter_batches() -> None:
     out = compensate_array(raw, batch[:, None, :])
     assert out.shape == (7, 10, 3)
     for b in (0, 3, 6):
-        assert np.abs(out[b] - compensate(raw, GantryParameters.from_vector(batch[b]))).max() \
-            < 1e-12
+        assert (
+            np.abs(out[b] - compensate(raw, GantryParameters.from_vector(batch[b]))).max() < 1e-12
+        )
     # (13,) and (N, 13) forms broadcast too
     assert compensate_array(raw, base.as_vector()).shape == (10, 3)
     assert compensate_array(raw, np.tile(base.as_vector(), (10, 1))).shape == (10, 3)
@@ -178,8 +202,9 @@ coords = st.tuples(st.floats(0.0, 2000.0), st.floats(0.0, 1500.0), st.floats(-60
 
 @settings(max_examples=200, deadline=None)
 @given(seed=realistic_seeds, point=coords, scale=st.floats(0.0, 3.0))
-def test_uncompensate_round_trip(seed: int, point: tuple[float, float, float],
-                                 scale: float) -> None:
+def test_uncompensate_round_trip(
+    seed: int, point: tuple[float, float, float], scale: float
+) -> None:
     params = params_of(InstallationErrors.random(np.random.default_rng(seed), scale=scale))
     raw = np.array([point])
     back = uncompensate(compensate(raw, params), params)

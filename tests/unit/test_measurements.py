@@ -83,7 +83,10 @@ def test_any_row_order_is_accepted(tmp_path: Path) -> None:
     ],
 )
 def test_bad_files_name_the_file_and_line(
-    tmp_path: Path, mutate: object, line: int, fragment: str,
+    tmp_path: Path,
+    mutate: object,
+    line: int,
+    fragment: str,
 ) -> None:
     path = _write(tmp_path, mutate(_paper_lines()))  # type: ignore[operator]
     with pytest.raises(MeasurementFileError) as info:
@@ -142,10 +145,14 @@ finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_va
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.dictionaries(
-    st.from_regex(r"[A-Za-z][A-Za-z0-9_.\-]{0,8}", fullmatch=True),
-    st.tuples(finite, finite, finite), min_size=1, max_size=12,
-))
+@given(
+    st.dictionaries(
+        st.from_regex(r"[A-Za-z][A-Za-z0-9_.\-]{0,8}", fullmatch=True),
+        st.tuples(finite, finite, finite),
+        min_size=1,
+        max_size=12,
+    )
+)
 def test_format_and_parse_round_trip_exactly(points: dict[str, tuple[float, float, float]]) -> None:
     parsed = parse_point_csv_text(format_point_csv(points), "mem")
     assert list(parsed) == list(points)

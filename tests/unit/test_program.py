@@ -24,8 +24,9 @@ BUNDLED_TEXT = (ROOT / "cellctl" / "data" / "programs" / "front-chassis.toml").r
 
 def _table(name: str) -> dict[str, list[float]]:
     with (PAPER / name).open(newline="") as fh:
-        return {row["feature"]: [float(row[k]) for k in ("x", "y", "z")]
-                for row in csv.DictReader(fh)}
+        return {
+            row["feature"]: [float(row[k]) for k in ("x", "y", "z")] for row in csv.DictReader(fh)
+        }
 
 
 def test_bundled_program_holds_table1_and_the_documented_tolerances() -> None:
@@ -94,47 +95,108 @@ P3_TOL = "nominal_mm = [-622.00, -494.00, 93.00]\ntolerance_mm = [0.5, 0.5, 0.5]
 @pytest.mark.parametrize(
     ("old", "new", "key", "line_fragment"),
     [
-        (P3_TOL, P3_TOL.replace("[0.5, 0.5, 0.5]", "[0.5, -0.5, 0.5]"),
-         "features[2].tolerance_mm[1]: tolerance must be >= 0", "tolerance_mm = [0.5, -0.5"),
-        ("plane_z_mm = -78.2\n", "plane_z_mm = -78.2\ncolour = 1\n",
-         "features[4].colour: unknown key", "colour = 1"),
-        ('id = "P6.2"', 'id = "P5.2"',
-         "features[5].poses[1].id: duplicate id 'P5.2' (also at features[4].poses[1].id)",
-         'id = "P5.2"'),
+        (
+            P3_TOL,
+            P3_TOL.replace("[0.5, 0.5, 0.5]", "[0.5, -0.5, 0.5]"),
+            "features[2].tolerance_mm[1]: tolerance must be >= 0",
+            "tolerance_mm = [0.5, -0.5",
+        ),
+        (
+            "plane_z_mm = -78.2\n",
+            "plane_z_mm = -78.2\ncolour = 1\n",
+            "features[4].colour: unknown key",
+            "colour = 1",
+        ),
+        (
+            'id = "P6.2"',
+            'id = "P5.2"',
+            "features[5].poses[1].id: duplicate id 'P5.2' (also at features[4].poses[1].id)",
+            'id = "P5.2"',
+        ),
         ('id = "P4"', 'id = "P2"', "features[3].id: duplicate id 'P2'", 'id = "P2"'),
-        ('uncertain_policy = "reject"', 'uncertain_policy = "maybe"',
-         "defaults.uncertain_policy: must be one of reject, accept", "uncertain_policy"),
-        ('fit_method = "simplex"', 'fit_method = "lsq"',
-         "defaults.fit_method: must be one of kabsch, simplex, minimax", "fit_method"),
-        ("coverage_factor = 2.0", "coverage_factor = 0", "coverage_factor: must be > 0",
-         "coverage_factor"),
-        ("monte_carlo_samples = 2000", "monte_carlo_samples = 2.5",
-         "monte_carlo_samples: must be an integer", "monte_carlo_samples"),
-        ("monte_carlo_seed = 14253", "monte_carlo_seed = true",
-         "monte_carlo_seed: must be an integer, got bool", "monte_carlo_seed"),
-        ('kind = "flange_point"', 'kind = "hole"', "features[0].kind: must be one of",
-         'kind = "hole"'),
-        ("[438.00, 318.00, -3.00]", '[438.00, "a", -3.00]',
-         "features[0].nominal_mm[1]: must be a number, got str", "nominal_mm"),
-        ("[438.00, 318.00, -3.00]", "[438.00, 318.00]",
-         "features[0].nominal_mm: must be an array of three numbers", "nominal_mm"),
-        ("[438.00, 318.00, -3.00]", "[438.00, 318.00, nan]",
-         "features[0].nominal_mm[2]: must be finite", "nominal_mm"),
-        ("x_mm = 734.392, y_mm = -16.300, z_mm = 517.114",
-         'x_mm = "a", y_mm = -16.300, z_mm = 517.114',
-         "features[5].poses[2].gantry_pose.x_mm: must be a number", 'x_mm = "a"'),
-        ("x_mm = 1187.967, y_mm = 386.976, ", "y_mm = 386.976, ",
-         "features[0].gantry_pose.x_mm: missing", "gantry_pose"),
+        (
+            'uncertain_policy = "reject"',
+            'uncertain_policy = "maybe"',
+            "defaults.uncertain_policy: must be one of reject, accept",
+            "uncertain_policy",
+        ),
+        (
+            'fit_method = "simplex"',
+            'fit_method = "lsq"',
+            "defaults.fit_method: must be one of kabsch, simplex, minimax",
+            "fit_method",
+        ),
+        (
+            "coverage_factor = 2.0",
+            "coverage_factor = 0",
+            "coverage_factor: must be > 0",
+            "coverage_factor",
+        ),
+        (
+            "monte_carlo_samples = 2000",
+            "monte_carlo_samples = 2.5",
+            "monte_carlo_samples: must be an integer",
+            "monte_carlo_samples",
+        ),
+        (
+            "monte_carlo_seed = 14253",
+            "monte_carlo_seed = true",
+            "monte_carlo_seed: must be an integer, got bool",
+            "monte_carlo_seed",
+        ),
+        (
+            'kind = "flange_point"',
+            'kind = "hole"',
+            "features[0].kind: must be one of",
+            'kind = "hole"',
+        ),
+        (
+            "[438.00, 318.00, -3.00]",
+            '[438.00, "a", -3.00]',
+            "features[0].nominal_mm[1]: must be a number, got str",
+            "nominal_mm",
+        ),
+        (
+            "[438.00, 318.00, -3.00]",
+            "[438.00, 318.00]",
+            "features[0].nominal_mm: must be an array of three numbers",
+            "nominal_mm",
+        ),
+        (
+            "[438.00, 318.00, -3.00]",
+            "[438.00, 318.00, nan]",
+            "features[0].nominal_mm[2]: must be finite",
+            "nominal_mm",
+        ),
+        (
+            "x_mm = 734.392, y_mm = -16.300, z_mm = 517.114",
+            'x_mm = "a", y_mm = -16.300, z_mm = 517.114',
+            "features[5].poses[2].gantry_pose.x_mm: must be a number",
+            'x_mm = "a"',
+        ),
+        (
+            "x_mm = 1187.967, y_mm = 386.976, ",
+            "y_mm = 386.976, ",
+            "features[0].gantry_pose.x_mm: missing",
+            "gantry_pose",
+        ),
         ('scara_pose = "P5.1"\n', "", "features[4].poses[0].scara_pose: missing", "[[features"),
         ("plane_z_mm = -78.2\n", "", "features[4].plane_z_mm: missing", "[[features]]"),
         ('name = "front-chassis"', "name = 3", "name: must be a string, got int", "name = 3"),
-        ('version = "1"', "version = 1.5", "version: must be a string or an integer",
-         "version = 1.5"),
+        (
+            'version = "1"',
+            "version = 1.5",
+            "version: must be a string or an integer",
+            "version = 1.5",
+        ),
         ('description = "Front', 'descr = "Front', "descr: unknown key", "descr ="),
     ],
 )
 def test_malformed_programs_name_the_key_and_line(
-    old: str, new: str, key: str, line_fragment: str,
+    old: str,
+    new: str,
+    key: str,
+    line_fragment: str,
 ) -> None:
     assert old in BUNDLED_TEXT
     text = BUNDLED_TEXT.replace(old, new, 1)
@@ -147,8 +209,7 @@ def test_malformed_programs_name_the_key_and_line(
 def test_lower_arm_feature_needs_exactly_three_poses() -> None:
     block = '[[features.poses]]\nid = "P6.3"\nscara_pose = "P6.3"\n'
     start = BUNDLED_TEXT.index(block)
-    end = BUNDLED_TEXT.index("\n\n", start) if "\n\n" in BUNDLED_TEXT[start:] else len(
-        BUNDLED_TEXT)
+    end = BUNDLED_TEXT.index("\n\n", start) if "\n\n" in BUNDLED_TEXT[start:] else len(BUNDLED_TEXT)
     err = _err(BUNDLED_TEXT[:start] + BUNDLED_TEXT[end:])
     assert "features[5].poses: a lower-arm feature needs exactly 3 poses" in str(err)
     four = BUNDLED_TEXT + '\n[[features.poses]]\nid = "P6.4"\nscara_pose = "P6.4"\n'
@@ -163,14 +224,16 @@ def test_syntax_error_carries_the_toml_line() -> None:
 
 
 def test_structure_errors() -> None:
-    assert "features: must be a non-empty array" in str(_err('name = "a"\nversion = "1"\n'
-                                                             "features = []\n"))
+    assert "features: must be a non-empty array" in str(
+        _err('name = "a"\nversion = "1"\nfeatures = []\n')
+    )
     assert "features: missing" in str(_err('name = "a"\nversion = "1"\n'))
     head = BUNDLED_TEXT.split("[[features]]")[0]
     body = "[[features]]" + "[[features]]".join(BUNDLED_TEXT.split("[[features]]")[1:3])
     assert "at least 3 flange_point features, got 2" in str(_err(head + body))
     flange_with_plane = BUNDLED_TEXT.replace(
-        'tolerance_mm = [0.5, 0.5, 0.5]\n', 'tolerance_mm = [0.5, 0.5, 0.5]\nplane_z_mm = 1.0\n', 1)
+        "tolerance_mm = [0.5, 0.5, 0.5]\n", "tolerance_mm = [0.5, 0.5, 0.5]\nplane_z_mm = 1.0\n", 1
+    )
     assert "features[0].plane_z_mm: unknown key" in str(_err(flange_with_plane))
     with pytest.raises(PartProgramError, match="not UTF-8"):
         parse_program(b"\xff", "x")

@@ -49,8 +49,9 @@ def _lpu_standard_uncertainty(sigma_mm: float) -> np.ndarray:
 
 def test_sensor_noise_propagation_agrees_with_the_law_of_propagation() -> None:
     sigma = 0.02
-    mc = monte_carlo_uncertainty(RAW, PROGRAM, None, None, sensor_noise_mm=sigma,
-                                 samples=20000, seed=1)
+    mc = monte_carlo_uncertainty(
+        RAW, PROGRAM, None, None, sensor_noise_mm=sigma, samples=20000, seed=1
+    )
     lpu = _lpu_standard_uncertainty(sigma)
     assert lpu[4:, 2].max() < 1e-9  # z of P5/P6 is the plane height
     mask = lpu > 1e-9
@@ -97,8 +98,9 @@ def test_parameter_draws_follow_the_covariance_and_leave_fixed_parameters_alone(
     draws, names = sample_parameters(gantry, cov, 40000, np.random.default_rng(0))
     assert names == ("h_x_mm", "cos_psi_x", "k_x1", "k_z")
     fixed = [k for k, n in enumerate(PARAMETER_NAMES) if n not in names]
-    np.testing.assert_array_equal(draws[:, fixed], np.broadcast_to(
-        gantry.as_vector()[fixed], (40000, len(fixed))))
+    np.testing.assert_array_equal(
+        draws[:, fixed], np.broadcast_to(gantry.as_vector()[fixed], (40000, len(fixed)))
+    )
     free = [PARAMETER_NAMES.index(n) for n in names]
     emp = np.cov(draws[:, free], rowvar=False)
     scale = np.sqrt(np.outer(np.diag(cov)[free], np.diag(cov)[free]))
@@ -120,8 +122,11 @@ def test_bad_covariances_are_refused() -> None:
     nan[2, 2] = np.nan
     with pytest.raises(UncertaintyError, match="finite"):
         sample_parameters(gantry, nan, 10, rng)
-    for kwargs, match in (({"samples": 1}, "at least 2"), ({"sensor_noise_mm": -1.0}, ">= 0"),
-                          ({"coverage_factor": 0.0}, "> 0")):
+    for kwargs, match in (
+        ({"samples": 1}, "at least 2"),
+        ({"sensor_noise_mm": -1.0}, ">= 0"),
+        ({"coverage_factor": 0.0}, "> 0"),
+    ):
         with pytest.raises(UncertaintyError, match=match):
             monte_carlo_uncertainty(RAW, PROGRAM, None, **kwargs)
 
@@ -160,8 +165,9 @@ def test_a_construction_failing_in_some_trials_gives_nan_u_and_a_reject() -> Non
     mc = monte_carlo_uncertainty(RAW, program, None, samples=400, seed=2)
     assert 0 < mc.failed_samples < 400
     assert np.isnan(mc.expanded_mm[5]).all() and np.isfinite(mc.expanded_mm[:5]).all()
-    result = evaluate_part(RAW, program, None, "kabsch", uncertain_policy="accept",
-                           samples=400, seed=2)
+    result = evaluate_part(
+        RAW, program, None, "kabsch", uncertain_policy="accept", samples=400, seed=2
+    )
     assert result.decision.decision == "reject"
     assert any("non-finite values for P6" in r for r in result.decision.reasons)
     assert result.to_json()["features"][5]["uncertainty_mm"][0] is None
