@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 from cellctl import __version__
 from cellctl.errors import CellctlError
+from cellctl.vision.stripe_cli import add_bench_stripe_parser, add_stripe_parser
 
 if TYPE_CHECKING:
     from cellctl.calibration.calfile import Calibration
@@ -143,9 +144,14 @@ def _read_paper_measurements(ids: Sequence[str]) -> dict[str, Any]:
     from cellctl.evaluation.measurements import parse_point_csv_text
 
     text = (resources.files("cellctl") / "data" / PAPER_MEASUREMENTS).read_text(encoding="utf-8")
-    return dict(parse_point_csv_text(
-        text, f"bundled:{PAPER_MEASUREMENTS}", required=ids, exact=True,
-    ))
+    return dict(
+        parse_point_csv_text(
+            text,
+            f"bundled:{PAPER_MEASUREMENTS}",
+            required=ids,
+            exact=True,
+        )
+    )
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -166,8 +172,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         measurements = dict(read_measurements(args.file, program.measurement_ids))
     calibration = _resolve_calibration(args)
     result = evaluate_part(
-        measurements, program, calibration, args.fit,
-        uncertain_policy=args.uncertain_policy, samples=args.samples, seed=args.seed,
+        measurements,
+        program,
+        calibration,
+        args.fit,
+        uncertain_policy=args.uncertain_policy,
+        samples=args.samples,
+        seed=args.seed,
     )
     if args.json:
         _print_json(result.to_json(), sys.stdout)
@@ -205,12 +216,14 @@ def _nonnegative_float(text: str) -> float:
 def _add_calibration_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument(
-        "--calibration", metavar="JSON",
+        "--calibration",
+        metavar="JSON",
         help="calibration file or bundled name (e.g. paper-table3); default: "
-             f"${CALIBRATION_ENV} if set, else none (with a warning)",
+        f"${CALIBRATION_ENV} if set, else none (with a warning)",
     )
     group.add_argument(
-        "--no-compensation", action="store_true",
+        "--no-compensation",
+        action="store_true",
         help="evaluate the raw readings without gantry compensation",
     )
 
@@ -219,30 +232,40 @@ def _build_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     from cellctl.evaluation.program import BUNDLED_PROGRAM, FIT_METHODS, UNCERTAIN_POLICIES
 
     p = sub.add_parser(
-        "evaluate", help="evaluate one part's measurement file",
+        "evaluate",
+        help="evaluate one part's measurement file",
         description="Evaluate a measurement file (CSV feature,x,y,z, raw cell coordinates in mm)"
-                    " against a part program: compensation, best fit, lower-arm construction, "
-                    "uncertainty (GUM S1 Monte Carlo) and the ISO 14253-1 decision.",
+        " against a part program: compensation, best fit, lower-arm construction, "
+        "uncertainty (GUM S1 Monte Carlo) and the ISO 14253-1 decision.",
     )
     p.add_argument("file", nargs="?", metavar="FILE", help="measurement CSV")
     p.add_argument(
-        "--paper", action="store_true",
+        "--paper",
+        action="store_true",
         help="evaluate the paper's Table 4 sample (bundled) instead of a FILE",
     )
     p.add_argument(
-        "--program", default=BUNDLED_PROGRAM, metavar="TOML",
+        "--program",
+        default=BUNDLED_PROGRAM,
+        metavar="TOML",
         help=f"part program file or bundled name (default {BUNDLED_PROGRAM})",
     )
     _add_calibration_options(p)
     p.add_argument("--fit", choices=FIT_METHODS, help="best-fit method (default: the program's)")
     p.add_argument(
-        "--uncertain-policy", choices=UNCERTAIN_POLICIES,
+        "--uncertain-policy",
+        choices=UNCERTAIN_POLICIES,
         help="what an 'uncertain' characteristic means for the part (default: the program's)",
     )
-    p.add_argument("--samples", type=_int_at_least(2), metavar="N",
-                   help="Monte Carlo samples (default: the program's)")
-    p.add_argument("--seed", type=int, metavar="N",
-                   help="Monte Carlo seed (default: the program's)")
+    p.add_argument(
+        "--samples",
+        type=_int_at_least(2),
+        metavar="N",
+        help="Monte Carlo samples (default: the program's)",
+    )
+    p.add_argument(
+        "--seed", type=int, metavar="N", help="Monte Carlo seed (default: the program's)"
+    )
     p.add_argument("--json", action="store_true", help="print the JSON contract object")
     p.set_defaults(handler=_cmd_evaluate)
 
@@ -334,14 +357,21 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         placements.append(Placement.from_points(raw, ref))
     prior = load_calibration(args.prior).gantry if args.prior is not None else None
     result = calibrate_gantry(
-        placements, prior=prior, fixed=tuple(args.fix or ()),
+        placements,
+        prior=prior,
+        fixed=tuple(args.fix or ()),
         sensor_noise_mm=args.sensor_noise_mm,
     )
     name = args.name or Path(args.out).stem
     source = {
         "placements": [
-            {"golden": g, "golden_sha256": _file_sha256(g),
-             "reference": r, "reference_sha256": _file_sha256(r), "ids": list(p.ids)}
+            {
+                "golden": g,
+                "golden_sha256": _file_sha256(g),
+                "reference": r,
+                "reference_sha256": _file_sha256(r),
+                "ids": list(p.ids),
+            }
             for (g, r), p in zip(pairs, placements, strict=True)
         ],
         "prior": args.prior,
@@ -354,7 +384,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         save_calibration(calibration, args.out)
     except OSError as exc:
         raise CalibrationFileError(
-            f"cannot write calibration: {exc.strerror or exc}", path=args.out,
+            f"cannot write calibration: {exc.strerror or exc}",
+            path=args.out,
         ) from exc
     if args.json:
         _print_json(_calibration_json(result, name, args.out), sys.stdout)
@@ -392,27 +423,53 @@ def _calibration_json(result: GantryCalibration, name: str, out_path: str) -> di
 
 def _build_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
-        "calibrate", help="calibrate the gantry model from golden-sample measurements",
+        "calibrate",
+        help="calibrate the gantry model from golden-sample measurements",
         description="Estimate the gantry installation-error parameters from one or more "
-                    "golden-sample placements: raw readings (CSV feature,x,y,z) and the same "
-                    "points' reference (CMM) coordinates. Pairs are matched in order: the "
-                    "positional GOLDEN_RAW first, then each --golden.",
+        "golden-sample placements: raw readings (CSV feature,x,y,z) and the same "
+        "points' reference (CMM) coordinates. Pairs are matched in order: the "
+        "positional GOLDEN_RAW first, then each --golden.",
     )
-    p.add_argument("golden_raw", nargs="?", metavar="GOLDEN_RAW.csv",
-                   help="raw readings of the golden sample (first placement)")
-    p.add_argument("--golden", action="append", metavar="CSV",
-                   help="raw readings of a further placement (repeatable)")
-    p.add_argument("--reference", action="append", metavar="CSV", required=True,
-                   help="reference coordinates, one per placement, in order (repeatable)")
+    p.add_argument(
+        "golden_raw",
+        nargs="?",
+        metavar="GOLDEN_RAW.csv",
+        help="raw readings of the golden sample (first placement)",
+    )
+    p.add_argument(
+        "--golden",
+        action="append",
+        metavar="CSV",
+        help="raw readings of a further placement (repeatable)",
+    )
+    p.add_argument(
+        "--reference",
+        action="append",
+        metavar="CSV",
+        required=True,
+        help="reference coordinates, one per placement, in order (repeatable)",
+    )
     p.add_argument("--out", required=True, metavar="CAL.json", help="calibration file to write")
     p.add_argument("--name", help="calibration name (default: the output file's stem)")
-    p.add_argument("--fix", action="append", metavar="PARAM",
-                   help="hold a gantry parameter at the prior (repeatable)")
-    p.add_argument("--prior", metavar="CAL",
-                   help="calibration (file or bundled name) for start values and fixed values "
-                        "(default: the ideal gantry)")
-    p.add_argument("--sensor-noise-mm", type=_nonnegative_float, default=0.02, metavar="MM",
-                   help="standard deviation of one measured coordinate (default 0.02)")
+    p.add_argument(
+        "--fix",
+        action="append",
+        metavar="PARAM",
+        help="hold a gantry parameter at the prior (repeatable)",
+    )
+    p.add_argument(
+        "--prior",
+        metavar="CAL",
+        help="calibration (file or bundled name) for start values and fixed values "
+        "(default: the ideal gantry)",
+    )
+    p.add_argument(
+        "--sensor-noise-mm",
+        type=_nonnegative_float,
+        default=0.02,
+        metavar="MM",
+        help="standard deviation of one measured coordinate (default 0.02)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(handler=_cmd_calibrate)
 
@@ -446,19 +503,30 @@ def _build_bench_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParse
     from cellctl.evaluation.program import BUNDLED_PROGRAM
 
     p = sub.add_parser(
-        "evaluate", help="time one part's evaluation per fit method",
+        "evaluate",
+        help="time one part's evaluation per fit method",
         description="Time evaluate_part for kabsch, simplex and minimax, with and without the "
-                    "Monte Carlo uncertainty, in one interleaved run; prints median, p95 and "
-                    "the ratio to kabsch.",
+        "Monte Carlo uncertainty, in one interleaved run; prints median, p95 and "
+        "the ratio to kabsch.",
     )
-    p.add_argument("--repeat", type=_positive_int, default=DEFAULT_REPEAT, metavar="N",
-                   help=f"timed evaluations per variant (default {DEFAULT_REPEAT})")
-    p.add_argument("--file", metavar="CSV",
-                   help="measurement file (default: the paper's Table 4, bundled)")
+    p.add_argument(
+        "--repeat",
+        type=_positive_int,
+        default=DEFAULT_REPEAT,
+        metavar="N",
+        help=f"timed evaluations per variant (default {DEFAULT_REPEAT})",
+    )
+    p.add_argument(
+        "--file", metavar="CSV", help="measurement file (default: the paper's Table 4, bundled)"
+    )
     p.add_argument("--program", default=BUNDLED_PROGRAM, metavar="TOML")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--calibration", default="paper-table3", metavar="JSON",
-                       help="calibration (default: bundled paper-table3)")
+    group.add_argument(
+        "--calibration",
+        default="paper-table3",
+        metavar="JSON",
+        help="calibration (default: bundled paper-table3)",
+    )
     group.add_argument("--no-compensation", action="store_true")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=_cmd_bench_evaluate)
@@ -538,7 +606,7 @@ async def _serve_sim_hardware(args: argparse.Namespace) -> int:
     try:
         try:
             await hw.start()
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:  # pymodbus reports a failed bind as RuntimeError
             raise UsageError(
                 f"cannot start the simulated hardware on host {args.host!r}: {exc}"
             ) from exc
@@ -555,7 +623,8 @@ async def _serve_sim_hardware(args: argparse.Namespace) -> int:
                 f"  laser head  {endpoints['laser']['port']} ({endpoints['laser']['baud']} 8N1)\n"
                 "  commands on stdin: fault NAME | clear [NAME] | part [SEED] | golden | truth"
                 " | status | time-scale F | help | quit; SIGINT/SIGTERM stop",
-                file=sys.stderr, flush=True,
+                file=sys.stderr,
+                flush=True,
             )
             queue: asyncio.Queue[str | None] = asyncio.Queue()
             threading.Thread(
@@ -576,6 +645,11 @@ async def _serve_sim_hardware(args: argparse.Namespace) -> int:
                     line = get.result()
                     if line is None:  # end of input: keep serving until a signal
                         reading = False
+                        print(
+                            "cellctl sim-hardware: end of stdin; serving until SIGINT or SIGTERM",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                         continue
                     reply = execute(hw, line)
                     if reply is not None:
@@ -604,33 +678,53 @@ def _cmd_sim_hardware(args: argparse.Namespace) -> int:
 
 def _build_sim_hardware(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
-        "sim-hardware", help="run the simulated cell hardware alone",
+        "sim-hardware",
+        help="run the simulated cell hardware alone",
         description="Start the simulated gantry PLC and SCARA (Modbus TCP servers) and the "
-                    "laser head (a pseudo-terminal) on one virtual world; print their endpoints "
-                    "as one JSON line on stdout, then read commands from stdin (one per line, "
-                    "one JSON reply line each). Runs until 'quit', SIGINT or SIGTERM; at the "
-                    "end of stdin it keeps running.",
+        "laser head (a pseudo-terminal) on one virtual world; print their endpoints "
+        "as one JSON line on stdout, then read commands from stdin (one per line, "
+        "one JSON reply line each). Runs until 'quit', SIGINT or SIGTERM; at the "
+        "end of stdin it keeps running.",
     )
-    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="N",
-                   help="seed of the virtual world and its streams (default 0)")
-    p.add_argument("--time-scale", type=_positive_float, default=1.0, metavar="F",
-                   help="motion runs F times faster than real time (default 1)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address the Modbus servers listen on (default 127.0.0.1)")
+    p.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=0,
+        metavar="N",
+        help="seed of the virtual world and its streams (default 0)",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=_positive_float,
+        default=1.0,
+        metavar="F",
+        help="motion runs F times faster than real time (default 1)",
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the Modbus servers listen on (default 127.0.0.1)",
+    )
     p.set_defaults(handler=_cmd_sim_hardware)
 
 
 # --------------------------------------------------------------------------- parser, main
 
-BENCH_COMMANDS: list[Builder] = [_build_bench_evaluate]
-COMMANDS: list[Builder] = [_build_evaluate, _build_calibrate, _build_bench, _build_sim_hardware]
+BENCH_COMMANDS: list[Builder] = [_build_bench_evaluate, add_bench_stripe_parser]
+COMMANDS: list[Builder] = [
+    _build_evaluate,
+    _build_calibrate,
+    add_stripe_parser,
+    _build_bench,
+    _build_sim_hardware,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cellctl",
         description="Cell controller for laser-vision dimensional inspection of car chassis "
-                    "modules.",
+        "modules.",
     )
     parser.add_argument("--version", action="version", version=f"cellctl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

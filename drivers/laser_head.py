@@ -432,17 +432,19 @@ class SerialLaserHead:
         return DeviceFault(msg, code=reply.code)
 
     def _no_reply(
-        self, command: Command, mark: tuple[int, int, int], attempts: str, started: float,
-        executed: bool | None, detail: str = "",
+        self,
+        command: Command,
+        mark: tuple[int, int, int],
+        attempts: str,
+        started: float,
+        executed: bool | None,
+        detail: str = "",
     ) -> DriverError:
         noise, rejected, unattributed = (
             a - b for a, b in zip(self.stats.corruption(), mark, strict=True)
         )
         elapsed = time.monotonic() - started
-        msg = (
-            f"no valid reply from the laser head to {command.text} "
-            f"({attempts}, {elapsed:.3f} s)"
-        )
+        msg = f"no valid reply from the laser head to {command.text} ({attempts}, {elapsed:.3f} s)"
         if detail:
             msg += f"; {detail}"
         if noise or rejected or unattributed:
@@ -494,9 +496,11 @@ class SerialLaserHead:
         started = time.monotonic()
         if not self._last_action_known:
             # After an action of unknown outcome, learn the head's LAST before the next one.
-            self._learn(decode_status(await self._query(
-                link, Command.query_status(), deadline, executed=False
-            )))
+            self._learn(
+                decode_status(
+                    await self._query(link, Command.query_status(), deadline, executed=False)
+                )
+            )
         prev = self._last_action_seq
         seq = self._alloc_seq(avoid=prev)
         mark = self.stats.corruption()
@@ -520,8 +524,14 @@ class SerialLaserHead:
         return await self._verify(link, command, seq, prev, deadline, mark, started)
 
     async def _verify(
-        self, link: _Link, command: Command, seq: int, prev: int | None, deadline: float,
-        mark: tuple[int, int, int], started: float,
+        self,
+        link: _Link,
+        command: Command,
+        seq: int,
+        prev: int | None,
+        deadline: float,
+        mark: tuple[int, int, int],
+        started: float,
     ) -> Reply:
         """The action's reply did not come: ask the head whether it performed it."""
         self._last_action_known = False
@@ -535,7 +545,9 @@ class SerialLaserHead:
             accept.add(stat_seq)
             checks += 1
             reply = await self._exchange(
-                link, encode_request(stat_seq, Command.query_status()), accept,
+                link,
+                encode_request(stat_seq, Command.query_status()),
+                accept,
                 min(self.settings.effective_reply_timeout_s, remaining),
             )
             if reply is None or reply.seq is None:
@@ -557,7 +569,11 @@ class SerialLaserHead:
                 return _reply_from_status(seq, command, rep)
             if rep.last_action_seq == prev:
                 raise self._no_reply(
-                    command, mark, f"sent once, {checks} STAT? check(s)", started, False,
+                    command,
+                    mark,
+                    f"sent once, {checks} STAT? check(s)",
+                    started,
+                    False,
                     f"the head reports it did not perform it (seq {seq:02X}); it was not resent",
                 )
             self._last_action_known = False
@@ -569,7 +585,11 @@ class SerialLaserHead:
                 executed=None,
             )
         raise self._no_reply(
-            command, mark, f"sent once, {checks} STAT? check(s)", started, None,
+            command,
+            mark,
+            f"sent once, {checks} STAT? check(s)",
+            started,
+            None,
             f"could not learn whether the head performed it (seq {seq:02X}); it was not resent",
         )
 
@@ -607,10 +627,12 @@ class SerialLaserHead:
         self.stats.last_error = f"port {self.settings.port} lost: {exc}"
         waiter, self._waiter = self._waiter, None
         if waiter is not None and not waiter.future.done():
-            waiter.future.set_exception(NotConnectedError(
-                f"laser head port {self.settings.port} dropped while waiting for a reply "
-                f"(outcome of the pending command unknown; it will not be resent): {exc}"
-            ))
+            waiter.future.set_exception(
+                NotConnectedError(
+                    f"laser head port {self.settings.port} dropped while waiting for a reply "
+                    f"(outcome of the pending command unknown; it will not be resent): {exc}"
+                )
+            )
         if self._state is LinkState.CONNECTED and self.settings.reconnect:
             self._state = LinkState.RECONNECTING
             self._reconnect_task = asyncio.get_running_loop().create_task(
@@ -625,9 +647,16 @@ class SerialLaserHead:
         loop = asyncio.get_running_loop()
         s = self.settings
         opener = partial(
-            serial.Serial, s.port, baudrate=s.baudrate, bytesize=serial.EIGHTBITS,
-            parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE, xonxoff=False,
-            rtscts=False, exclusive=s.exclusive, timeout=0,
+            serial.Serial,
+            s.port,
+            baudrate=s.baudrate,
+            bytesize=serial.EIGHTBITS,
+            parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE,
+            xonxoff=False,
+            rtscts=False,
+            exclusive=s.exclusive,
+            timeout=0,
         )
         fut = loop.run_in_executor(None, opener)
         try:

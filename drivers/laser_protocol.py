@@ -338,9 +338,7 @@ class Request:
 
 def encode_request(seq: int, command: Command) -> bytes:
     """The request frame for ``command`` with sequence number ``seq`` (0..255)."""
-    if not re.fullmatch(_VERB, command.verb) or any(
-        not a or " " in a for a in command.args
-    ):
+    if not re.fullmatch(_VERB, command.verb) or any(not a or " " in a for a in command.args):
         raise ValueError(f"not a valid command: {command!r}")
     return encode_frame(REQUEST_START, f"{format_seq(seq)} {command.text}")
 
@@ -613,8 +611,10 @@ class PointMeasurement:
 
     def fields(self) -> list[tuple[str, str]]:
         """The reply fields; ValueError for a value the protocol cannot carry."""
-        if isinstance(self.quality, bool) or not isinstance(self.quality, int) or not (
-            0 <= self.quality <= QUALITY_MAX
+        if (
+            isinstance(self.quality, bool)
+            or not isinstance(self.quality, int)
+            or not (0 <= self.quality <= QUALITY_MAX)
         ):
             raise ValueError(f"quality must be an integer 0..{QUALITY_MAX}, got {self.quality!r}")
         return [

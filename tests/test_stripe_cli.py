@@ -19,8 +19,14 @@ from cellctl.vision.stripe_cli import add_bench_stripe_parser, add_stripe_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 STRIPE_KEYS = {"width", "height", "position", "peak", "valid", "saturated"}
-BENCH_KEYS = {"size", "extractor_ms", "naive_ms", "read_limit_ms", "ratio_to_read_limit",
-              "speedup_vs_naive"}
+BENCH_KEYS = {
+    "size",
+    "extractor_ms",
+    "naive_ms",
+    "read_limit_ms",
+    "ratio_to_read_limit",
+    "speedup_vs_naive",
+}
 
 
 def _root() -> argparse.ArgumentParser:
@@ -43,8 +49,9 @@ def _main(argv: list[str]) -> int:
         return 2
 
 
-def _stripe_frame(width: int, height: int, seed: int, dtype: type = np.uint8,
-                  scale: float = 1.0) -> tuple[NDArray[np.unsignedinteger], NDArray[np.float64]]:
+def _stripe_frame(
+    width: int, height: int, seed: int, dtype: type = np.uint8, scale: float = 1.0
+) -> tuple[NDArray[np.unsignedinteger], NDArray[np.float64]]:
     rng = np.random.default_rng(seed)
     truth = height / 2 + 0.05 * (np.arange(width) - width / 2) + rng.uniform(-0.5, 0.5, width)
     r = np.arange(height, dtype=np.float64)[:, None]
@@ -63,8 +70,9 @@ def _check_stripe_doc(doc: dict[str, object], width: int, height: int, n: int) -
 
 
 @pytest.mark.parametrize(("dtype", "scale"), [(np.uint8, 1.0), (np.uint16, 256.0)])
-def test_stripe_json_columns(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                             dtype: type, scale: float) -> None:
+def test_stripe_json_columns(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], dtype: type, scale: float
+) -> None:
     frame, truth = _stripe_frame(200, 120, 1, dtype, scale)
     path = tmp_path / "frame.png"
     assert cv2.imwrite(str(path), frame)
@@ -136,8 +144,14 @@ def test_bench_stripe_bad_size(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "cellctl", *args], capture_output=True,
-                          text=True, cwd=ROOT, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "cellctl", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        check=False,
+    )
 
 
 def test_python_m_cellctl_stripe(tmp_path: Path) -> None:

@@ -140,12 +140,7 @@ def _document(cal: Calibration) -> dict[str, Any]:
             "parameters": cal.gantry.as_dict(),
             "angles_deg": cal.gantry.angles_deg(),
             "standard_uncertainty": {
-                n: (
-                    None
-                    if cal.standard_uncertainty.get(n) is None
-                    else float(cal.standard_uncertainty[n])
-                )  # type: ignore[arg-type]
-                for n in PARAMETER_NAMES
+                n: _optional_float(cal.standard_uncertainty.get(n)) for n in PARAMETER_NAMES
             },
             "covariance": cov,
             "fixed": list(cal.fixed),
@@ -530,3 +525,7 @@ def calibration_from_result(
 
 def _with_checksum(cal: Calibration) -> Calibration:
     return replace(cal, checksum=document_checksum(_document(cal)))
+
+
+def _optional_float(value: float | None) -> float | None:
+    return None if value is None else float(value)

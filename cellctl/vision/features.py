@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -236,6 +236,32 @@ def _robust_plane(points: FloatArray, counts: Counter[str]) -> tuple[PlaneFit, B
     return fit_plane(points[keep]), keep
 
 
+def _serial_inflation(runs: Sequence[FloatArray], plane: PlaneFit, max_lag: int = 12) -> float:
+    """Variance inflation of a plane fit for residuals correlated along each stripe.
+
+    Speckle and the extractor's smoothing make neighbouring columns' heights correlated, so
+    N points carry less than N independent samples: the factor is ``1 + 2 sum_k rho_k``
+    over the pooled positive autocorrelations ``rho_k`` (lags 1..``max_lag`` columns)."""
+    num = np.zeros(max_lag + 1)
+    cnt = np.zeros(max_lag + 1)
+    for pts in runs:
+        r = (pts - plane.centroid_mm) @ plane.normal
+        r = r[np.abs(r) <= _OUTLIER_SIGMAS * max(plane.rms_mm, 1e-12)]
+        for k in range(min(max_lag, r.size - 1) + 1):
+            num[k] += float(r[: r.size - k] @ r[k:])
+            cnt[k] += r.size - k
+    if cnt[0] == 0 or num[0] <= 0:
+        return 1.0
+    rho = (num / np.maximum(cnt, 1)) / (num[0] / cnt[0])
+    return float(1.0 + 2.0 * np.sum(np.clip(rho[1:][cnt[1:] > 0], 0.0, None)))
+
+
+def _inflated(plane: PlaneFit, runs: Sequence[FloatArray]) -> PlaneFit:
+    f = _serial_inflation(runs, plane)
+    return replace(plane, normal_cov=plane.normal_cov * f,
+                   offset_std_mm=plane.offset_std_mm * float(np.sqrt(f)))
+
+
 def _chords(
     scans: Sequence[StripeScan], model: SensorModel, *, min_run: int, min_gap_mm: float,
     near_mm: FloatArray | None, counts: Counter[str],
@@ -329,6 +355,7 @@ def measure_flange(
                      counts=counts)
     all_pts = (np.vstack([c.points for c in chords]) if chords else np.zeros((0, 3)))
     plane, _keep = _robust_plane(all_pts, counts)
+    plane = _inflated(plane, [c.points for c in chords])
     with_gap = [c for c in chords if c.ends is not None]
     if len(with_gap) < _MIN_CHORDS:
         raise FeatureMeasurementError(
@@ -415,6 +442,7 @@ def measure_pad(
             float(np.median(np.linalg.norm(np.diff(pts[a:b], axis=0), axis=1))))
     all_pts = np.vstack(plane_pts) if plane_pts else np.zeros((0, 3))
     plane, _ = _robust_plane(all_pts, counts)
+    plane = _inflated(plane, plane_pts)
     if len(fam) != 2 or min(len(v) for v in fam.values()) < min_chords:
         raise FeatureMeasurementError(
             f"{feature}: need two families of at least {min_chords} stripes across the pad "
@@ -472,3 +500,34 @@ def _line2d(xy: FloatArray, column_step_mm: float) -> _Line2D:
     # sum of two such ends
     q_var = column_step_mm ** 2 / 12.0 / 2.0
     return _Line2D(c, vt[0], vt[1], var, int(xy.shape[0]), float(t @ t), q_var)
+
+
+# ------------------------------------------------------------------------------ sweep plans
+
+
+def flange_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 11.5, step_mm: float = 1.5
+                 ) -> list[tuple[FloatArray, float]]:
+    """Gantry poses (readings (x, y, z) mm, R deg) of a sweep across a flange hole expected at
+    ``nominal_mm`` (cell/readings frame): the stripe (along x at R = 0) stepped in y over
+    ``+-half_span_mm``. The span must exceed the hole radius so that both ends of the hole's
+    chords, and near-tangent chords on both sides, are seen."""
+    if not (half_span_mm > 0 and step_mm > 0):
+        raise ValueError(f"half_span_mm and step_mm must be > 0, got {half_span_mm}, {step_mm}")
+    c = np.asarray(nominal_mm, dtype=np.float64).reshape(3)
+    n = int(np.floor(half_span_mm / step_mm))
+    return [(c + np.array([0.0, k * step_mm, 0.0]), 0.0) for k in range(-n, n + 1)]
+
+
+def pad_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 15.0, step_mm: float = 3.0
+              ) -> list[tuple[FloatArray, float]]:
+    """Gantry poses (readings mm, R deg) for :func:`measure_pad`: stripes along x (R = 0)
+    stepped in y, then along y (R = 90 deg) stepped in x, over ``+-half_span_mm`` about the
+    pad centre expected at ``nominal_mm``. The span must stay inside the pad (half size
+    25 mm on the chassis) so that every stripe crosses two opposite edges."""
+    if not (half_span_mm > 0 and step_mm > 0):
+        raise ValueError(f"half_span_mm and step_mm must be > 0, got {half_span_mm}, {step_mm}")
+    c = np.asarray(nominal_mm, dtype=np.float64).reshape(3)
+    n = int(np.floor(half_span_mm / step_mm))
+    ks = np.arange(-n, n + 1) * step_mm
+    return ([(c + np.array([0.0, k, 0.0]), 0.0) for k in ks]
+            + [(c + np.array([k, 0.0, 0.0]), 90.0) for k in ks])

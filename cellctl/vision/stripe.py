@@ -15,7 +15,7 @@ Algorithm (per column; ``rows=True`` transposes the frame first), docs/stripe-ex
    second reflection) -> the run with the larger background-subtracted integral over
    ``+-half_window`` rows; equal integrals -> the topmost.
 3. Local background: a straight line through the means of two flank samples on each side
-   (``half_window + 2`` and ``+ 3`` rows from the peak), so background gradients cancel.
+   (``half_window + 3`` and ``+ 4`` rows from the peak), so background gradients cancel.
 4. Noise: robust (MAD) standard deviation of the flank-sample differences pooled over all
    columns; a column is valid when its peak exceeds the background by
    ``max(threshold_sigma * noise, min_contrast)``, the window lies inside the frame and the fit
@@ -80,7 +80,8 @@ class StripeResult:
 
 
 def _check_frame(
-    frame: NDArray[np.generic], roi: tuple[int, int, int, int] | None,
+    frame: NDArray[np.generic],
+    roi: tuple[int, int, int, int] | None,
 ) -> NDArray[np.unsignedinteger]:
     arr = np.asarray(frame)
     if arr.ndim != 2:
@@ -98,7 +99,7 @@ def _check_frame(
                 f"roi (x={x}, y={y}, width={w}, height={h}) is not inside the "
                 f"{arr.shape[1]}x{arr.shape[0]} frame"
             )
-        arr = arr[y:y + h, x:x + w]
+        arr = arr[y : y + h, x : x + w]
     return arr
 
 
@@ -111,9 +112,9 @@ def _first_last_max(
     """
     H, W = img.shape
     nfull = H // BLOCK_ROWS
-    blocks = img[:nfull * BLOCK_ROWS].reshape(nfull, BLOCK_ROWS, W).max(axis=1)
+    blocks = img[: nfull * BLOCK_ROWS].reshape(nfull, BLOCK_ROWS, W).max(axis=1)
     if H % BLOCK_ROWS:
-        blocks = np.concatenate([blocks, img[nfull * BLOCK_ROWS:].max(axis=0, keepdims=True)])
+        blocks = np.concatenate([blocks, img[nfull * BLOCK_ROWS :].max(axis=0, keepdims=True)])
     first_block, last_block, colmax = _first_last_index(blocks)
     flat = img.reshape(-1)
     cols = np.arange(W)
@@ -150,9 +151,13 @@ def _first_last_index(
     return first, last, colmax
 
 
-def _run_end(img: NDArray[np.unsignedinteger], start: NDArray[np.intp],
-             value: NDArray[np.unsignedinteger], cols: NDArray[np.intp], step: int,
-             ) -> NDArray[np.intp]:
+def _run_end(
+    img: NDArray[np.unsignedinteger],
+    start: NDArray[np.intp],
+    value: NDArray[np.unsignedinteger],
+    cols: NDArray[np.intp],
+    step: int,
+) -> NDArray[np.intp]:
     """Last row of the run of ``value`` that starts at ``start`` going ``step`` (+1 / -1)."""
     H = img.shape[0]
     offs = np.arange(MAX_RUN_ROWS)[:, None] * step
@@ -163,8 +168,12 @@ def _run_end(img: NDArray[np.unsignedinteger], start: NDArray[np.intp],
     return start + (length - 1) * step
 
 
-def _window_integral(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp],
-                     cols: NDArray[np.intp], half_window: int) -> NDArray[np.float64]:
+def _window_integral(
+    img: NDArray[np.unsignedinteger],
+    centre: NDArray[np.intp],
+    cols: NDArray[np.intp],
+    half_window: int,
+) -> NDArray[np.float64]:
     H = img.shape[0]
     inner = FLANK_GAP + 2
     k = half_window + inner
@@ -175,8 +184,11 @@ def _window_integral(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp],
 
 
 def _choose_runs(
-    img: NDArray[np.unsignedinteger], first: NDArray[np.intp], last: NDArray[np.intp],
-    colmax: NDArray[np.unsignedinteger], half_window: int,
+    img: NDArray[np.unsignedinteger],
+    first: NDArray[np.intp],
+    last: NDArray[np.intp],
+    colmax: NDArray[np.unsignedinteger],
+    half_window: int,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Start and end row of the primary run of maxima per column (rule in the module doc)."""
     start = first.copy()
@@ -201,10 +213,19 @@ def _choose_runs(
     return start, end
 
 
-def _fit(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp], cols: NDArray[np.intp],
-         half_window: int, sat_level: float | None,
-         ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float32],
-                    NDArray[np.float32], NDArray[np.bool_]]:
+def _fit(
+    img: NDArray[np.unsignedinteger],
+    centre: NDArray[np.intp],
+    cols: NDArray[np.intp],
+    half_window: int,
+    sat_level: float | None,
+) -> tuple[
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float32],
+    NDArray[np.float32],
+    NDArray[np.bool_],
+]:
     """Gaussian log-LS fit in a window about ``centre`` (columns ``cols``).
 
     ``sat_level``: clip level whose samples get weight 0, or None when no column here clips.
@@ -214,7 +235,9 @@ def _fit(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp], cols: NDArr
     H, W = img.shape
     inner = FLANK_GAP + 2
     k = half_window + inner
-    offsets = np.arange(-k, k + 1)
+    # Read only the fit window and the two flank samples on each side (not the gap rows).
+    core_idx = np.arange(-half_window, half_window + 1)
+    offsets = np.concatenate([[-k, 1 - k], core_idx, [k - 1, k]])
     # Windows that would leave the frame are read shifted inside and flagged unusable.
     inside = (centre >= k) & (centre <= H - 1 - k)
     safe = np.clip(centre, k, H - 1 - k)
@@ -223,11 +246,11 @@ def _fit(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp], cols: NDArr
     # solve below runs in float64.
     left = raw[0] + raw[1]
     right = raw[-1] + raw[-2]
-    core_off = offsets[inner:-inner].astype(np.float32)
+    core_off = core_idx.astype(np.float32)
     # Background line through the flank means at -(k - 0.5) and +(k - 0.5) rows.
     slope = (right - left) * np.float32(0.5 / (2 * k - 1))
     bg0 = (left + right) * np.float32(0.25)
-    core = raw[inner:-inner]
+    core = raw[2:-2]
     v = core - bg0
     v -= core_off[:, None] * slope
     usable = v > 0.5
@@ -241,8 +264,8 @@ def _fit(img: NDArray[np.unsignedinteger], centre: NDArray[np.intp], cols: NDArr
         usable &= ~clipped
     wy = wgt * np.log(vpos)
     powers = core_off[None, :] ** np.arange(5, dtype=np.float32)[:, None]  # (5, n)
-    s0, s1, s2, s3, s4 = (powers @ wgt).astype(np.float64)      # sums w x^k, k = 0..4
-    t0, t1, t2 = (powers[:3] @ wy).astype(np.float64)           # sums w y x^k, k = 0..2
+    s0, s1, s2, s3, s4 = (powers @ wgt).astype(np.float64)  # sums w x^k, k = 0..4
+    t0, t1, t2 = (powers[:3] @ wy).astype(np.float64)  # sums w y x^k, k = 0..2
     # Cramer's rule for the 3x3 normal equations (batched, closed form).
     m1 = s2 * s4 - s3 * s3
     m2 = s1 * s4 - s2 * s3
@@ -309,15 +332,24 @@ def extract_stripe(
     saturated = colmax >= sat_level
     any_sat = bool(saturated.any())
     shift, sigma, bg0, flank_d, ok = _fit(
-        img, centre, np.arange(W), half_window, sat_level if any_sat else None,
+        img,
+        centre,
+        np.arange(W),
+        half_window,
+        sat_level if any_sat else None,
     )
     # Flat (saturated) tops need a window reaching half_window rows past the run, so that the
     # fit sees unclipped samples on both sides: refit those columns only.
-    long_run = np.flatnonzero(saturated | (end - start > 1)) if any_sat else \
-        np.flatnonzero(end - start > 1)
+    long_run = (
+        np.flatnonzero(saturated | (end - start > 1))
+        if any_sat
+        else np.flatnonzero(end - start > 1)
+    )
     if long_run.size:
-        hw_long = min(half_window + int((end - start)[long_run].max() + 1) // 2,
-                      (img.shape[0] - 1) // 2 - FLANK_GAP - 2)
+        hw_long = min(
+            half_window + int((end - start)[long_run].max() + 1) // 2,
+            (img.shape[0] - 1) // 2 - FLANK_GAP - 2,
+        )
         s2, g2, b2, _f2, ok2 = _fit(img, centre[long_run], long_run, hw_long, sat_level)
         shift[long_run], sigma[long_run], bg0[long_run], ok[long_run] = s2, g2, b2, ok2
     contrast = colmax.astype(np.float64) - bg0
@@ -328,8 +360,13 @@ def extract_stripe(
     noise = float(_MAD_TO_SIGMA * np.partition(absd, half)[half] / np.sqrt(2.0))
     threshold = max(threshold_sigma * noise, float(min_contrast))
     reach = np.maximum(half_window, (end - start + 1) / 2 + 1)
-    valid = (ok & (contrast > threshold) & np.isfinite(shift) & np.isfinite(sigma)
-             & (np.abs(shift) <= reach))
+    valid = (
+        ok
+        & (contrast > threshold)
+        & np.isfinite(shift)
+        & np.isfinite(sigma)
+        & (np.abs(shift) <= reach)
+    )
     position = np.where(valid, centre + shift + origin, np.nan)
     width = np.where(valid, _FWHM_PER_SIGMA * sigma, np.nan)
     return StripeResult(

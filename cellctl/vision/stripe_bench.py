@@ -99,11 +99,13 @@ def bench_stripe(size: str = DEFAULT_SIZE, *, repeat: int = DEFAULT_REPEAT) -> d
 
 def format_bench_stripe(report: dict[str, Any]) -> str:
     """Readable text of :func:`bench_stripe`'s report."""
-    return "\n".join([
-        f"stripe extraction, {report['size']} 8-bit, single thread (medians per frame)",
-        f"  extractor   {report['extractor_ms']:8.3f} ms",
-        f"  naive       {report['naive_ms']:8.3f} ms  (argmax axis 0 + 3-point parabola)",
-        f"  read limit  {report['read_limit_ms']:8.3f} ms  (frame.max())",
-        f"  extractor / read limit  {report['ratio_to_read_limit']:6.1f} x",
-        f"  speedup vs naive        {report['speedup_vs_naive']:6.1f} x",
-    ])
+    return "\n".join(
+        [
+            f"stripe extraction, {report['size']} 8-bit, single thread (medians per frame)",
+            f"  extractor   {report['extractor_ms']:8.3f} ms",
+            f"  naive       {report['naive_ms']:8.3f} ms  (argmax axis 0 + 3-point parabola)",
+            f"  read limit  {report['read_limit_ms']:8.3f} ms  (frame.max())",
+            f"  extractor / read limit  {report['ratio_to_read_limit']:6.1f} x",
+            f"  speedup vs naive        {report['speedup_vs_naive']:6.1f} x",
+        ]
+    )

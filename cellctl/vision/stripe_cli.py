@@ -36,7 +36,8 @@ def read_grey_png(path: str) -> NDArray[np.unsignedinteger]:
         raise StripeImageError("cannot read the image (missing file or not an image)", path=path)
     if img.ndim != 2:
         raise StripeImageError(
-            f"not a grey image: {img.shape[2]} channels (need a single-channel PNG)", path=path,
+            f"not a grey image: {img.shape[2]} channels (need a single-channel PNG)",
+            path=path,
         )
     if img.dtype not in (np.uint8, np.uint16):
         raise StripeImageError(f"unsupported depth {img.dtype} (need 8- or 16-bit)", path=path)
@@ -113,14 +114,18 @@ def _positive_int(text: str) -> int:
 def add_stripe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``stripe FRAME.png [--rows] [--json]`` to the top-level subparsers."""
     p = sub.add_parser(
-        "stripe", help="extract the laser stripe from one grey PNG frame",
+        "stripe",
+        help="extract the laser stripe from one grey PNG frame",
         description="Subpixel laser-stripe centre per image column (per row with --rows) of an "
-                    "8- or 16-bit grey PNG; pixel-centre convention (row r covers "
-                    "[r - 0.5, r + 0.5]). See docs/stripe-extraction.md.",
+        "8- or 16-bit grey PNG; pixel-centre convention (row r covers "
+        "[r - 0.5, r + 0.5]). See docs/stripe-extraction.md.",
     )
     p.add_argument("frame", metavar="FRAME.png", help="8- or 16-bit single-channel PNG")
-    p.add_argument("--rows", action="store_true",
-                   help="the line is roughly vertical: one centre (column) per image row")
+    p.add_argument(
+        "--rows",
+        action="store_true",
+        help="the line is roughly vertical: one centre (column) per image row",
+    )
     p.add_argument("--json", action="store_true", help="print the JSON contract object")
     p.set_defaults(handler=_cmd_stripe)
 
@@ -128,14 +133,21 @@ def add_stripe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
 def add_bench_stripe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``stripe [--size WxH] [--repeat N] [--json]`` to the ``bench`` subparsers."""
     p = sub.add_parser(
-        "stripe", help="time the stripe extractor vs a naive baseline and the read limit",
+        "stripe",
+        help="time the stripe extractor vs a naive baseline and the read limit",
         description="Single-thread medians per synthetic 8-bit frame: the extractor, a naive "
-                    "numpy argmax + parabola baseline and the read limit (frame.max()), "
-                    "interleaved in one run over the same frames.",
+        "numpy argmax + parabola baseline and the read limit (frame.max()), "
+        "interleaved in one run over the same frames.",
     )
-    p.add_argument("--size", default=DEFAULT_SIZE, metavar="WxH",
-                   help=f"frame size (default {DEFAULT_SIZE})")
-    p.add_argument("--repeat", type=_positive_int, default=DEFAULT_REPEAT, metavar="N",
-                   help=f"timed frames per variant (default {DEFAULT_REPEAT})")
+    p.add_argument(
+        "--size", default=DEFAULT_SIZE, metavar="WxH", help=f"frame size (default {DEFAULT_SIZE})"
+    )
+    p.add_argument(
+        "--repeat",
+        type=_positive_int,
+        default=DEFAULT_REPEAT,
+        metavar="N",
+        help=f"timed frames per variant (default {DEFAULT_REPEAT})",
+    )
     p.add_argument("--json", action="store_true", help="print the JSON contract object")
     p.set_defaults(handler=_cmd_bench_stripe)

@@ -110,8 +110,17 @@ LASER_BAUD: int = 115200
 """The baud rate announced for the laser head's pty (a pty ignores it; the head's default)."""
 
 
-class SimHardwareError(RuntimeError):
-    """Misuse of the simulated hardware (not started, restarted after stop, bad argument)."""
+class SimHardwareError(Exception):
+    """Base of the simulated hardware's own errors."""
+
+
+class SimHardwareArgumentError(SimHardwareError, ValueError):
+    """A bad argument (seed, time scale) to the simulated hardware."""
+
+
+class SimHardwareStateError(SimHardwareError, RuntimeError):
+    """A call that does not fit the hardware's state (not running, restarted after stop, a
+    background thread that does not start or stop)."""
 
 
 # ------------------------------------------------------------------------------ fixture
@@ -199,14 +208,31 @@ class CellCamera(SimCamera):
     at one pose number and has no "arms away" state)."""
 
     def __init__(
-        self, world: World, *, arm_pose_source: Callable[[], int | None], load: Load,
-        sensor: SensorTruth, faults: FaultInjector, pose_source: Callable[[], GantryPosition],
-        width: int = 1280, height: int = 1024, bit_depth: int = 8, seed: int = 0,
+        self,
+        world: World,
+        *,
+        arm_pose_source: Callable[[], int | None],
+        load: Load,
+        sensor: SensorTruth,
+        faults: FaultInjector,
+        pose_source: Callable[[], GantryPosition],
+        width: int = 1280,
+        height: int = 1024,
+        bit_depth: int = 8,
+        seed: int = 0,
         settings: RenderSettings | None = None,
     ) -> None:
         super().__init__(
-            world, load=load, sensor=sensor, faults=faults, width=width, height=height,
-            bit_depth=bit_depth, seed=seed, settings=settings, pose_source=pose_source,
+            world,
+            load=load,
+            sensor=sensor,
+            faults=faults,
+            width=width,
+            height=height,
+            bit_depth=bit_depth,
+            seed=seed,
+            settings=settings,
+            pose_source=pose_source,
         )
         self._arm_pose_source = arm_pose_source
 
@@ -257,7 +283,7 @@ class SimHardware:
         camera_height: int = 1024,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise SimHardwareError(f"seed must be an integer >= 0, got {seed!r}")
+            raise SimHardwareArgumentError(f"seed must be an integer >= 0, got {seed!r}")
         _check_time_scale(time_scale)
         self.seed = seed
         self.world = world if world is not None else World(seed=seed)
@@ -285,18 +311,31 @@ class SimHardware:
         self._noise_rng = np.random.default_rng([seed, 23])
         self._current = self._place(self.world.part, self.world.part.seed)
         self.plc = SimPlc(
-            self.faults, time_scale=time_scale, soft_limits=self.soft_limits, host=host,
+            self.faults,
+            time_scale=time_scale,
+            soft_limits=self.soft_limits,
+            host=host,
             port=plc_port,
         )
         self.scara = SimScara(self.faults, time_scale=time_scale, host=host, port=scara_port)
         self.laser = SimLaserHead(
-            self.faults, seed=seed, link_path=laser_link_path, range_mm=self._range_mm,
-            measure=self._sensor_point, measuring_range_mm=measuring_range_mm,
+            self.faults,
+            seed=seed,
+            link_path=laser_link_path,
+            range_mm=self._range_mm,
+            measure=self._sensor_point,
+            measuring_range_mm=measuring_range_mm,
         )
         self.camera = CellCamera(
-            self.world, arm_pose_source=self._arm_pose_number, load=self._current.load,
-            sensor=self.sensor, faults=self.faults, pose_source=self.gantry_position,
-            width=camera_width, height=camera_height, seed=seed,
+            self.world,
+            arm_pose_source=self._arm_pose_number,
+            load=self._current.load,
+            sensor=self.sensor,
+            faults=self.faults,
+            pose_source=self.gantry_position,
+            width=camera_width,
+            height=camera_height,
+            seed=seed,
         )
         self._state = "new"
         self._thread: threading.Thread | None = None
@@ -314,7 +353,9 @@ class SimHardware:
         if self._state == "running":
             return
         if self._state != "new":
-            raise SimHardwareError("SimHardware cannot be restarted after stop(); make a new one")
+            raise SimHardwareStateError(
+                "SimHardware cannot be restarted after stop(); make a new one"
+            )
         self._state = "starting"
         try:
             await self.plc.start()
@@ -345,7 +386,9 @@ class SimHardware:
         return self
 
     async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         await self.stop()
@@ -361,11 +404,11 @@ class SimHardware:
         )
         self._thread.start()
         if not ready.wait(timeout_s):
-            raise SimHardwareError(f"simulated hardware did not start within {timeout_s} s")
+            raise SimHardwareStateError(f"simulated hardware did not start within {timeout_s} s")
         if self._thread_error is not None:
             self._thread.join(timeout_s)
             self._thread = None
-            raise SimHardwareError(
+            raise SimHardwareStateError(
                 f"simulated hardware failed to start: {self._thread_error}"
             ) from self._thread_error
         return self
@@ -379,14 +422,16 @@ class SimHardware:
             loop.call_soon_threadsafe(loop.stop)
         thread.join(timeout_s)
         if thread.is_alive():
-            raise SimHardwareError(f"simulated hardware did not stop within {timeout_s} s")
+            raise SimHardwareStateError(f"simulated hardware did not stop within {timeout_s} s")
         self._thread = None
 
     def __enter__(self) -> SimHardware:
         return self.start_in_thread()
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         self.stop_in_thread()
@@ -413,13 +458,19 @@ class SimHardware:
         "scara": {"host", "port", "unit"}, "laser": {"port": pty path, "baud"},
         "camera": "in-process"}`` (soft limits as ``{"x_mm": [min, max], ...}``)."""
         if self._state != "running":
-            raise SimHardwareError("endpoints are known only while the hardware is running")
+            raise SimHardwareStateError("endpoints are known only while the hardware is running")
         lim = self.soft_limits
         return {
             "plc": {
-                "host": self.plc.host, "port": self.plc.port, "unit": GANTRY_DEVICE_ID,
-                "soft_limits": {"x_mm": list(lim.x_mm), "y_mm": list(lim.y_mm),
-                                "z_mm": list(lim.z_mm), "r_deg": list(lim.r_deg)},
+                "host": self.plc.host,
+                "port": self.plc.port,
+                "unit": GANTRY_DEVICE_ID,
+                "soft_limits": {
+                    "x_mm": list(lim.x_mm),
+                    "y_mm": list(lim.y_mm),
+                    "z_mm": list(lim.z_mm),
+                    "r_deg": list(lim.r_deg),
+                },
             },
             "scara": {"host": self.scara.host, "port": self.scara.port, "unit": SCARA_DEVICE_ID},
             "laser": {"port": self.laser.port_path, "baud": LASER_BAUD},
@@ -473,7 +524,7 @@ class SimHardware:
         deviations and arm geometry (``VirtualPart(seed)``); ``deviations`` sets them (mm,
         part frame, P1..P6). Neither: a fresh seed from this hardware's own stream."""
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-            raise SimHardwareError(f"part seed must be an integer >= 0, got {seed!r}")
+            raise SimHardwareArgumentError(f"part seed must be an integer >= 0, got {seed!r}")
         if seed is None and deviations is None:
             with self._lock:
                 seed = int(self._part_rng.integers(0, 2**31 - 1))
@@ -497,8 +548,11 @@ class SimHardware:
         ids = [k for k in item.measured_ids if k in cell]
         readings = self.world.gantry.readings_for_point_mm(np.array([cell[k] for k in ids]))
         return LoadTruth(
-            item=item.name, seed=cur.seed, placement=cur.load.placement,
-            part_mm=item.true_points_part_mm(), cell_mm=cell,
+            item=item.name,
+            seed=cur.seed,
+            placement=cur.load.placement,
+            part_mm=item.true_points_part_mm(),
+            cell_mm=cell,
             raw_mm={k: readings[i] for i, k in enumerate(ids)},
         )
 
@@ -566,7 +620,7 @@ class SimHardware:
 
     def status(self) -> dict[str, Any]:
         """A JSON-friendly snapshot: active faults, the load, true gantry and SCARA state,
-        the laser head's state and the time scale."""
+        the laser head's state, the world's seed and sensor noise, the time scale."""
         g = self.gantry_position()
         with self._lock:
             cur = self._current
@@ -574,23 +628,43 @@ class SimHardware:
         return {
             "faults": sorted(self.faults.snapshot()),
             "load": {"item": cur.load.item.name, "seed": cur.seed},
-            "gantry": {"x1_mm": round(g.x1_mm, 6), "x2_mm": round(g.x2_mm, 6),
-                       "y_mm": round(g.y_mm, 6), "z_mm": round(g.z_mm, 6),
-                       "r_deg": round(g.r_deg, 6), "moving": self.plc.is_moving()},
-            "scara": {"joints": [round(j, 6) for j in self.scara.truth()],
-                      "arm_pose": self.arm_pose(), "moving": self.scara.is_moving()},
-            "laser": {"laser_on": head.laser_on, "exposure_us": head.exposure_us,
-                      "error_code": head.error_code},
+            "gantry": {
+                "x1_mm": round(g.x1_mm, 6),
+                "x2_mm": round(g.x2_mm, 6),
+                "y_mm": round(g.y_mm, 6),
+                "z_mm": round(g.z_mm, 6),
+                "r_deg": round(g.r_deg, 6),
+                "moving": self.plc.is_moving(),
+            },
+            "scara": {
+                "joints": [round(j, 6) for j in self.scara.truth()],
+                "arm_pose": self.arm_pose(),
+                "moving": self.scara.is_moving(),
+            },
+            "laser": {
+                "laser_on": head.laser_on,
+                "exposure_us": head.exposure_us,
+                "error_code": head.error_code,
+            },
+            "world": {
+                "seed": self.world.seed,
+                "sensor_noise_mm": self.world.sensor_noise_mm,
+                "fixture_fit_rms_mm": round(self.fixture.rms_mm, 6),
+            },
             "time_scale": self._time_scale,
             "running": self.running,
         }
 
 
 def _check_time_scale(time_scale: float) -> None:
-    if isinstance(time_scale, bool) or not isinstance(time_scale, int | float) or not (
-        math.isfinite(time_scale) and time_scale > 0
+    if (
+        isinstance(time_scale, bool)
+        or not isinstance(time_scale, int | float)
+        or not (math.isfinite(time_scale) and time_scale > 0)
     ):
-        raise SimHardwareError(f"time_scale must be a finite number > 0, got {time_scale!r}")
+        raise SimHardwareArgumentError(
+            f"time_scale must be a finite number > 0, got {time_scale!r}"
+        )
 
 
 def _rescale_clock(ctl: SimMotionController, time_scale: float) -> None:

@@ -158,7 +158,8 @@ def _inside_box(bx: FloatArray, by: FloatArray, fx: FloatArray, fy: FloatArray,
     return out
 
 
-def _laser_plane_camera(sensor: SensorTruth) -> tuple[FloatArray, float]:
+def laser_plane_camera(sensor: SensorTruth) -> tuple[FloatArray, float]:
+    """The true laser sheet in the camera frame: unit normal n and d with n . p = d (mm)."""
     r = sensor.camera_rotation
     n = r.apply(sensor.laser_normal)
     p = sensor.to_camera(sensor.laser_point_mm)[0]
@@ -219,7 +220,7 @@ def render_plate_stripe(
     The plate extends ``half_size_mm`` about the board centre frame origin. Returns the image,
     the true centre row per column and the true camera-frame point per column (W, 3)."""
     st = settings or RenderSettings()
-    ln, ld = _laser_plane_camera(sensor)
+    ln, ld = laser_plane_camera(sensor)
     pn, pd = pose.plane()
     direction = np.cross(ln, pn)
     direction /= np.linalg.norm(direction)

@@ -73,10 +73,17 @@ def reply_frames(draw: st.DrawFn) -> bytes:
     return encode_error(draw(st.none() | st.just(seq)), draw(st.integers(1, 99)), text or "")
 
 
-commands = st.sampled_from([
-    Command.laser(True), Command.laser(False), Command.query_exposure(), Command.trigger(),
-    Command.query_status(), Command.query_identity(), Command.query_range(),
-]) | st.integers(EXPOSURE_MIN_US, EXPOSURE_MAX_US).map(Command.set_exposure)
+commands = st.sampled_from(
+    [
+        Command.laser(True),
+        Command.laser(False),
+        Command.query_exposure(),
+        Command.trigger(),
+        Command.query_status(),
+        Command.query_identity(),
+        Command.query_range(),
+    ]
+) | st.integers(EXPOSURE_MIN_US, EXPOSURE_MAX_US).map(Command.set_exposure)
 
 request_frames = st.builds(encode_request, st.integers(0, 255), commands)
 
@@ -164,7 +171,8 @@ def test_replies_in_garbage_only_intact_frames_accepted(
 ) -> None:
     stream, intact = sample
     accepted = [
-        reencode_reply(i) for i in feed_all(ReplyParser(), chunked(stream, cuts))
+        reencode_reply(i)
+        for i in feed_all(ReplyParser(), chunked(stream, cuts))
         if isinstance(i, Reply)
     ]
     # Nothing but frames sent intact is accepted, and all of them are, in order.
@@ -178,7 +186,8 @@ def test_requests_in_garbage_only_intact_frames_accepted(
 ) -> None:
     stream, intact = sample
     accepted = [
-        encode_request(i.seq, i.command) for i in feed_all(RequestParser(), chunked(stream, cuts))
+        encode_request(i.seq, i.command)
+        for i in feed_all(RequestParser(), chunked(stream, cuts))
         if isinstance(i, Request)
     ]
     assert accepted == intact
@@ -253,8 +262,9 @@ def test_every_status_round_trips(report: StatusReport, seq: int) -> None:
 
 
 _COORDS = st.floats(-9999.99994, 9999.99994, allow_nan=False)
-_COORD_TEXT = st.from_regex(r"[+-](?:0|[1-9][0-9]{0,4})\.[0-9]{3,5}|[+-]?[0-9]{1,3}\.[0-9]{4}",
-                            fullmatch=True)
+_COORD_TEXT = st.from_regex(
+    r"[+-](?:0|[1-9][0-9]{0,4})\.[0-9]{3,5}|[+-]?[0-9]{1,3}\.[0-9]{4}", fullmatch=True
+)
 
 
 @FUZZ

@@ -102,7 +102,10 @@ async def test_every_command_round_trip(sim: SimLaserHead, laser: SerialLaserHea
     status = await laser.status()
     truth = sim.status_report()
     assert (status.laser_on, status.exposure_us, status.temperature_c, status.error_code) == (
-        truth.laser_on, truth.exposure_us, truth.temperature_c, truth.error_code,
+        truth.laser_on,
+        truth.exposure_us,
+        truth.temperature_c,
+        truth.error_code,
     )
     assert status.link is LinkState.CONNECTED
     assert await laser.status_report() == sim.status_report()
@@ -335,8 +338,10 @@ async def test_garbage_on_the_line_gives_correct_values_or_protocol_errors(
                     (0,) if executed is False else (0, 1)
                 )
     sim.faults.clear()
-    print(f"\nunder laser_garbage: {ok}/120 calls correct, {len(failures)} ProtocolError, "
-          f"{laser.stats}")
+    print(
+        f"\nunder laser_garbage: {ok}/120 calls correct, {len(failures)} ProtocolError, "
+        f"{laser.stats}"
+    )
     for failure in failures:
         print("  ", failure, "executed:", failure.executed)
     assert ok >= 90, f"only {ok}/120 calls succeeded: {failures[:3]}"
@@ -496,8 +501,12 @@ def test_sim_head_follows_the_documented_error_handling(sim: SimLaserHead) -> No
         assert (r.seq, r.code) == (0x24, ErrorCode.MALFORMED)
         (r,) = _exchange_raw(port, encode_request(0x25, Command("EXP", ("5",))), 1)
         assert (r.seq, r.code) == (0x25, ErrorCode.OUT_OF_RANGE)
-        for seq, cmd in [(0x26, Command("LASER", ("MAYBE",))), (0x27, Command("TRIG", ("5",))),
-                         (0x28, Command("EXP", ("1e3",))), (0x29, Command("STAT?", ("X",)))]:
+        for seq, cmd in [
+            (0x26, Command("LASER", ("MAYBE",))),
+            (0x27, Command("TRIG", ("5",))),
+            (0x28, Command("EXP", ("1e3",))),
+            (0x29, Command("STAT?", ("X",))),
+        ]:
             (r,) = _exchange_raw(port, encode_request(seq, cmd), 1)
             assert (r.seq, r.code) == (seq, ErrorCode.BAD_ARGUMENT)
         # A request cut short by the next one: one error for it, then the next one's reply.
@@ -591,7 +600,9 @@ async def test_measure_waits_for_the_exposure_without_retrying(
     assert laser.stats.query_retries == 0
 
 
-async def test_measure_is_retried_after_a_lost_reply(sim: SimLaserHead, laser: SerialLaserHead) -> None:
+async def test_measure_is_retried_after_a_lost_reply(
+    sim: SimLaserHead, laser: SerialLaserHead
+) -> None:
     await laser.laser(True)
     sim.lose_next_replies(1)
     assert await laser.measure_point() == (0.0, 0.0, 0.0)

@@ -101,9 +101,15 @@ def test_document_worked_example_register_table() -> None:
 @pytest.mark.parametrize(
     "command",
     [
-        Command.laser(True), Command.laser(False), Command.set_exposure(10),
-        Command.set_exposure(100_000), Command.query_exposure(), Command.trigger(),
-        Command.query_status(), Command.query_identity(), Command.query_range(),
+        Command.laser(True),
+        Command.laser(False),
+        Command.set_exposure(10),
+        Command.set_exposure(100_000),
+        Command.query_exposure(),
+        Command.trigger(),
+        Command.query_status(),
+        Command.query_identity(),
+        Command.query_range(),
     ],
 )
 def test_request_round_trip(command: Command) -> None:
@@ -115,10 +121,18 @@ def test_request_round_trip(command: Command) -> None:
 
 
 def test_queries_and_actions() -> None:
-    assert {c.is_query for c in (Command.query_status(), Command.query_exposure(),
-                                 Command.query_identity(), Command.query_range())} == {True}
-    assert {c.is_query for c in (Command.laser(True), Command.set_exposure(500),
-                                 Command.trigger())} == {False}
+    assert {
+        c.is_query
+        for c in (
+            Command.query_status(),
+            Command.query_exposure(),
+            Command.query_identity(),
+            Command.query_range(),
+        )
+    } == {True}
+    assert {
+        c.is_query for c in (Command.laser(True), Command.set_exposure(500), Command.trigger())
+    } == {False}
 
 
 def test_exposure_argument_checked_before_encoding() -> None:
@@ -316,8 +330,18 @@ def test_point_measurement_round_trips_to_four_decimals() -> None:
 
 @pytest.mark.parametrize(
     ("key", "bad"),
-    [("X", "0.1234"), ("X", "+01.0000"), ("Y", "+1.000"), ("Y", "+1.00000"), ("Z", "-0.0000"),
-     ("Z", "+1e-3"), ("Z", "+10000.0000"), ("Q", "101"), ("Q", "050"), ("Q", "-1")],
+    [
+        ("X", "0.1234"),
+        ("X", "+01.0000"),
+        ("Y", "+1.000"),
+        ("Y", "+1.00000"),
+        ("Z", "-0.0000"),
+        ("Z", "+1e-3"),
+        ("Z", "+10000.0000"),
+        ("Q", "101"),
+        ("Q", "050"),
+        ("Q", "-1"),
+    ],
 )
 def test_decode_point_refuses_non_canonical_values(key: str, bad: str) -> None:
     good = PointMeasurement(1.0, -2.0, 3.0, 90).fields()

@@ -20,14 +20,27 @@ NOISE = 4.0
 def _truth(width: int, height: int, rng: np.random.Generator) -> NDArray[np.float64]:
     """A gently tilted and curved line with a random subpixel centre in every column."""
     x = np.arange(width) - width / 2
-    return (height * 0.45 + rng.uniform(-3, 3) + 0.03 * x + 60.0 * (x / width) ** 2
-            + rng.uniform(-0.5, 0.5, width))
+    return (
+        height * 0.45
+        + rng.uniform(-3, 3)
+        + 0.03 * x
+        + 60.0 * (x / width) ** 2
+        + rng.uniform(-0.5, 0.5, width)
+    )
 
 
 def _frame(
-    seed: int, *, width: int = 1280, height: int = 256, amp: float = AMP, sigma: float = SIGMA,
-    bg: float | NDArray[np.float64] = BG, noise: float = NOISE, scale: float = 1.0,
-    dtype: type[np.unsignedinteger] = np.uint8, empty: NDArray[np.bool_] | None = None,
+    seed: int,
+    *,
+    width: int = 1280,
+    height: int = 256,
+    amp: float = AMP,
+    sigma: float = SIGMA,
+    bg: float | NDArray[np.float64] = BG,
+    noise: float = NOISE,
+    scale: float = 1.0,
+    dtype: type[np.unsignedinteger] = np.uint8,
+    empty: NDArray[np.bool_] | None = None,
     extra: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.unsignedinteger], NDArray[np.float64]]:
     rng = np.random.default_rng(seed)
@@ -179,7 +192,7 @@ def test_roi_positions_in_full_frame_coordinates() -> None:
     assert res.position.shape == (w,)
     np.testing.assert_array_equal(res.index, np.arange(x, x + w))
     assert res.valid.all()
-    assert _rms(res.position, truth[x:x + w]) <= 0.05
+    assert _rms(res.position, truth[x : x + w]) <= 0.05
     # A ROI that excludes the stripe finds nothing.
     assert not extract_stripe(frame, roi=(0, 400, 1280, 100)).valid.any()
 
@@ -262,3 +275,35 @@ def test_bad_options() -> None:
         extract_stripe(frame, smooth=2)
     with pytest.raises(FrameError, match="half_window"):
         extract_stripe(frame, half_window=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 300),
+    w=st.integers(1, 40),
+    top=st.sampled_from([1, 3, 255, 65535]),
+    seed=st.integers(0, 2**31),
+)
+def test_first_last_index_matches_argmax(n: int, w: int, top: int, seed: int) -> None:
+    from cellctl.vision.stripe import _first_last_index
+
+    dtype: type[np.unsignedinteger] = np.uint8 if top <= 255 else np.uint16
+    a: NDArray[np.unsignedinteger] = (
+        np.random.default_rng(seed).integers(0, top + 1, (n, w)).astype(dtype)
+    )
+    first, last, colmax = _first_last_index(a)
+    np.testing.assert_array_equal(first, a.argmax(axis=0))
+    np.testing.assert_array_equal(last, n - 1 - a[::-1].argmax(axis=0))
+    np.testing.assert_array_equal(colmax, a.max(axis=0))
+
+
+@settings(max_examples=40, deadline=None)
+@given(h=st.integers(16, 200), w=st.integers(1, 30), seed=st.integers(0, 2**31))
+def test_peak_search_matches_argmax(h: int, w: int, seed: int) -> None:
+    from cellctl.vision.stripe import _first_last_max
+
+    a = np.random.default_rng(seed).integers(0, 6, (h, w)).astype(np.uint8)  # many ties
+    first, last, colmax = _first_last_max(a)
+    np.testing.assert_array_equal(first, a.argmax(axis=0))
+    np.testing.assert_array_equal(last, h - 1 - a[::-1].argmax(axis=0))
+    np.testing.assert_array_equal(colmax, a.max(axis=0))
