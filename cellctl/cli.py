@@ -346,6 +346,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         save_calibration,
     )
     from cellctl.calibration.golden import Placement, calibrate_gantry
+    from cellctl.calibration.montecarlo import calibrate_gantry_monte_carlo
     from cellctl.errors import CalibrationFileError
     from cellctl.evaluation.measurements import read_point_csv
 
@@ -356,12 +357,26 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         ref = read_point_csv(reference, required=list(raw))
         placements.append(Placement.from_points(raw, ref))
     prior = load_calibration(args.prior).gantry if args.prior is not None else None
-    result = calibrate_gantry(
-        placements,
-        prior=prior,
-        fixed=tuple(args.fix or ()),
-        sensor_noise_mm=args.sensor_noise_mm,
-    )
+    if args.method == "monte-carlo":
+        if args.fix:
+            raise UsageError("--fix applies to --method least-squares only")
+        # The paper's method: uniform random search within the default bounds, seeded so the
+        # same data give the same file.
+        result = calibrate_gantry_monte_carlo(
+            placements,
+            n_samples=args.samples,
+            bounds=None,
+            rng=np.random.default_rng(args.seed),
+            prior=prior,
+            sensor_noise_mm=args.sensor_noise_mm,
+        )
+    else:
+        result = calibrate_gantry(
+            placements,
+            prior=prior,
+            fixed=tuple(args.fix or ()),
+            sensor_noise_mm=args.sensor_noise_mm,
+        )
     name = args.name or Path(args.out).stem
     source = {
         "placements": [
@@ -375,6 +390,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             for (g, r), p in zip(pairs, placements, strict=True)
         ],
         "prior": args.prior,
+        "method": args.method,
         "fixed_by_user": list(args.fix or ()),
         "residuals_before_mm": np.asarray(result.residuals_before_mm).tolist(),
         "residuals_after_mm": np.asarray(result.residuals_after_mm).tolist(),
@@ -469,6 +485,27 @@ def _build_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         default=0.02,
         metavar="MM",
         help="standard deviation of one measured coordinate (default 0.02)",
+    )
+    p.add_argument(
+        "--method",
+        choices=("least-squares", "monte-carlo"),
+        default="least-squares",
+        help="least-squares (default: scipy least_squares with uncertainties and "
+        "identifiability) or monte-carlo (the paper's random search)",
+    )
+    p.add_argument(
+        "--samples",
+        type=_int_at_least(1),
+        default=20000,
+        metavar="N",
+        help="parameter sets drawn by --method monte-carlo (default 20000)",
+    )
+    p.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=0,
+        metavar="N",
+        help="random seed of --method monte-carlo (default 0)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(handler=_cmd_calibrate)

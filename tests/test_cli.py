@@ -306,3 +306,31 @@ def test_bench_evaluate_table(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "uncertainty included" in out and "uncertainty excluded" in out
     assert "minimax" in out
+
+
+def test_calibrate_with_the_papers_monte_carlo_search(tmp_path: Path) -> None:
+    # The optional method of the paper: a seeded random search; it must still reduce the
+    # residuals, but least squares (the default) reaches lower ones on the same data.
+    files = _golden_files(tmp_path, 3)
+
+    def rms_after(*extra: str) -> float:
+        out = tmp_path / f"cal{len(extra)}.json"
+        proc = _run("calibrate", *files, "--out", str(out), "--json", *extra)
+        assert proc.returncode == 0, proc.stderr
+        load_calibration(out)
+        return float(json.loads(proc.stdout)["rms_after_mm"])
+
+    mc = rms_after("--method", "monte-carlo", "--samples", "5000", "--seed", "1")
+    ls = rms_after()
+    assert ls < mc
+    refused = _run(
+        "calibrate",
+        *files,
+        "--out",
+        str(tmp_path / "x.json"),
+        "--method",
+        "monte-carlo",
+        "--fix",
+        "k_z",
+    )
+    assert refused.returncode == 2 and "--fix" in refused.stderr
