@@ -60,3 +60,8 @@ class CalibrationFileError(InputFileError):
 
 class CalibrationError(CellctlError):
     """A calibration cannot be computed from the given data."""
+
+
+class FeatureMeasurementError(CellctlError):
+    """A feature cannot be measured from the stripes given (too few valid points, no hole
+    edge, degenerate geometry). A measurement fault: never replaced by a number."""

@@ -112,6 +112,7 @@ def test_arm_pad_centres_match_the_truth_within_their_uncertainty() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_flange_and_pad_centres_many_seeds() -> None:
     flanges = [_flange(seed, k) for seed in range(100, 140) for k in FLANGE_IDS]
     _check(flanges, 0.05, 0.5)

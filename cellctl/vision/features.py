@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from cellctl.errors import CellctlError
+from cellctl.errors import FeatureMeasurementError
 from cellctl.vision.triangulation import SensorModel
 
 FloatArray = NDArray[np.float64]
@@ -49,11 +49,6 @@ _OUTLIER_FLOOR_MM = 0.02
 _MIN_PLANE_POINTS = 30
 _MIN_EDGE_POINTS = 8
 _MIN_CHORDS = 2
-
-
-class FeatureMeasurementError(CellctlError):
-    """A feature cannot be measured from the stripes given (too few valid points, no hole
-    edge, degenerate geometry). A measurement fault: never replaced by a number."""
 
 
 class StripeLike(Protocol):
@@ -121,7 +116,8 @@ class FeatureResult:
     ``covariance_mm2`` (3, 3); ``std_mm`` its per-axis square roots; ``n_points`` the stripe
     points used (plane and edge), ``n_edge_points`` the edge points used; ``rejected`` counts of
     discarded stripe points (or chords) by reason; ``radius_mm`` the fitted hole radius (flange
-    only, apparent), ``plane`` the fitted surface plane, ``edge_rms_mm`` the edge fit residual.
+    only, apparent), ``plane`` the fitted surface plane, ``edge_rms_mm`` the edge fit
+    residual; ``extra`` other figures (flange: ``radius_std_mm``, ``chords``).
     """
 
     feature: str
@@ -153,13 +149,10 @@ class FeatureResult:
 
 @dataclass(frozen=True, eq=False)
 class _Chord:
-    """The valid runs of one stripe: points (cell, mm), the run ends next to the widest
-    interior gap (or none)."""
+    """One stripe's valid points (cell frame, mm) and the run ends bounding the hole's gap."""
 
     points: FloatArray  # (k, 3) plane points of this stripe
-    direction: FloatArray  # unit, along the stripe (increasing column), cell frame
-    ends: FloatArray | None  # (2, 3) the two points bounding the gap / the run ends
-    scan_index: int
+    ends: FloatArray | None  # (2, 3) the two points bounding the hole's gap
 
 
 def _runs(valid: BoolArray) -> NDArray[np.intp]:
@@ -267,18 +260,12 @@ def _chords(
     near_mm: FloatArray | None, counts: Counter[str],
 ) -> list[_Chord]:
     """Per stripe: its plane points and, if the stripe has an interior gap of at least
-    ``min_gap_mm`` (the hole), the two points bounding it; without an interior gap the
-    ends of the longest run (used for pads)."""
+    ``min_gap_mm`` (the hole), the two points bounding it (else None)."""
     chords = []
-    for i, (pts, ok, runs, _scan) in enumerate(_triangulate_scans(scans, model, min_run,
-                                                                   counts)):
+    for pts, ok, runs, _scan in _triangulate_scans(scans, model, min_run, counts):
         if runs.shape[0] == 0:
             continue
         good = pts[ok]
-        first, last = pts[runs[0, 0]], pts[runs[-1, 1] - 1]
-        direction = last - first
-        norm = float(np.linalg.norm(direction))
-        direction = direction / norm if norm > 0 else np.array([1.0, 0.0, 0.0])
         ends: FloatArray | None = None
         if runs.shape[0] >= 2:
             left = pts[runs[:-1, 1] - 1]
@@ -292,7 +279,7 @@ def _chords(
                 else:
                     j = cand[np.argmax(gaps[cand])]
                 ends = np.vstack([left[j], right[j]])
-        chords.append(_Chord(good, direction, ends, i))
+        chords.append(_Chord(good, ends))
     return chords
 
 

@@ -33,6 +33,7 @@ cal.to_json()})``; back: ``SensorCalibration.from_json(cal.extra_sections["senso
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,6 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from cellctl.calibration.calfile import Calibration
 from cellctl.errors import CalibrationError, CalibrationFileError
 from cellctl.geometry.transforms import RigidTransform
 from cellctl.vision.features import FeatureMeasurementError, StripeLike, StripeScan, fit_plane
@@ -420,3 +422,22 @@ class SensorCalibration:
             raise
         except (KeyError, TypeError, ValueError, CalibrationError) as exc:
             raise CalibrationFileError(f"sensor section is malformed: {exc!r}") from exc
+
+
+SENSOR_SECTION = "sensor"
+"""Name of the top-level section of the versioned calibration file that holds the sensor
+calibration, next to the gantry parameters (carried inside the file's checksum)."""
+
+
+def with_sensor_calibration(calibration: Calibration, sensor: SensorCalibration) -> Calibration:
+    """``calibration`` with its ``"sensor"`` section set to ``sensor`` (other sections kept);
+    save it with :func:`cellctl.calibration.calfile.save_calibration`."""
+    sections = dict(calibration.extra_sections)
+    sections[SENSOR_SECTION] = sensor.to_json()
+    return dataclasses.replace(calibration, extra_sections=sections)
+
+
+def sensor_calibration_of(calibration: Calibration) -> SensorCalibration | None:
+    """The sensor calibration stored in a calibration file, or None if it has none."""
+    section = calibration.extra_sections.get(SENSOR_SECTION)
+    return None if section is None else SensorCalibration.from_json(section)

@@ -27,6 +27,8 @@ from cellctl.vision.sensor_calibration import (
     calibrate_hand_eye,
     calibrate_intrinsics,
     calibrate_laser_plane,
+    sensor_calibration_of,
+    with_sensor_calibration,
 )
 from cellctl.vision.stripe import StripeResult, extract_stripe
 from cellctl.vision.triangulation import CameraIntrinsics, LaserPlane, design_camera_pose
@@ -176,8 +178,12 @@ def test_json_round_trip_through_the_calibration_file(chain: Chain, tmp_path: Pa
     cal = SensorCalibration(chain.intrinsics, chain.laser, chain.hand_eye)
     base = load_calibration("paper-table3")
     path = tmp_path / "cell.json"
-    save_calibration(dataclasses.replace(base, extra_sections={"sensor": cal.to_json()}), path)
-    back = SensorCalibration.from_json(load_calibration(path).extra_sections["sensor"])
+    assert sensor_calibration_of(base) is None
+    save_calibration(with_sensor_calibration(base, cal), path)
+    loaded = load_calibration(path)
+    assert loaded.gantry == base.gantry  # the gantry parameters sit beside it, unchanged
+    back = sensor_calibration_of(loaded)
+    assert back is not None
     uv = np.array([[100.0, 500.0], [640.0, 512.0], [1200.0, 530.0]])
     np.testing.assert_allclose(back.model().pixels_to_sensor(uv),
                                cal.model().pixels_to_sensor(uv), atol=1e-9)
