@@ -26,6 +26,7 @@ from drivers.errors import (
 from drivers.modbus import (
     COMMON_ALARMS,
     COUNTS_PER_UNIT,
+    DEFAULT_TIMING,
     HEADER_COUNT,
     MAP_VERSION,
     STATUS_COUNT,
@@ -34,8 +35,7 @@ from drivers.modbus import (
     CommandParams,
     Deadline,
     HandshakeDriver,
-    LinkConfig,
-    ModbusLink,
+    ModbusTiming,
     StatusBit,
     StatusHeader,
     check_reserved,
@@ -168,11 +168,12 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
     *and* the actual X (mean of X1 and X2), Y, Z are within ``tolerance_mm`` of the target and
     R within ``tolerance_deg``; |X2 - X1| above ``max_skew_mm`` stops the gantry and raises
     :class:`SkewFault`. Times in seconds: every call takes ``timeout_s`` (None = the default
-    constant); ``request_timeout_s`` bounds one Modbus request; the PLC heartbeat must change
-    within ``watchdog_s``; the driver writes its own every ``heartbeat_period_s``.
+    constant); ``timing`` (:class:`drivers.modbus.ModbusTiming`) holds the link's and the
+    handshake's times.
     """
 
     device = "gantry"
+    link_name = "gantry PLC"
 
     def __init__(
         self,
@@ -185,17 +186,16 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         tolerance_mm: float = 0.01,
         tolerance_deg: float = 0.01,
         speed_pct: int = 100,
-        request_timeout_s: float = 0.5,
-        connect_timeout_s: float = 1.0,
-        heartbeat_period_s: float = 0.1,
-        watchdog_s: float = 1.0,
-        backoff_initial_s: float = 0.05,
-        backoff_max_s: float = 2.0,
-        poll_period_s: float = 0.005,
-        ack_timeout_s: float = 0.5,
+        timing: ModbusTiming = DEFAULT_TIMING,
     ) -> None:
-        if not 1 <= speed_pct <= 100:
-            raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
+        super().__init__(
+            host,
+            port,
+            device_id=device_id,
+            identity=(GANTRY_MAP_ID, MAP_VERSION),
+            timing=timing,
+            speed_pct=speed_pct,
+        )
         for name, value in (
             ("max_skew_mm", max_skew_mm),
             ("tolerance_mm", tolerance_mm),
@@ -203,27 +203,10 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         ):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        link = ModbusLink(
-            LinkConfig(
-                host=host,
-                port=port,
-                device_id=device_id,
-                name="gantry PLC",
-                request_timeout_s=request_timeout_s,
-                connect_timeout_s=connect_timeout_s,
-                heartbeat_period_s=heartbeat_period_s,
-                peer_watchdog_s=watchdog_s,
-                backoff_initial_s=backoff_initial_s,
-                backoff_max_s=backoff_max_s,
-                identity=(GANTRY_MAP_ID, MAP_VERSION),
-            )
-        )
-        super().__init__(link, poll_period_s=poll_period_s, ack_timeout_s=ack_timeout_s)
         self.soft_limits = soft_limits or SoftLimits()
         self.max_skew_mm = max_skew_mm
         self.tolerance_mm = tolerance_mm
         self.tolerance_deg = tolerance_deg
-        self.speed_pct = speed_pct
 
     def _decode(self, words: Sequence[int]) -> GantryFrame:
         return decode_gantry_status(words)

@@ -404,21 +404,80 @@ class LinkConfig:
     peer_heartbeat_address: int = 2
 
     def __post_init__(self) -> None:
-        for name in (
-            "request_timeout_s",
-            "connect_timeout_s",
-            "heartbeat_period_s",
-            "peer_watchdog_s",
-            "backoff_initial_s",
-            "backoff_max_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"LinkConfig.{name} must be a positive number, got {value!r}")
-        if self.peer_watchdog_s <= self.heartbeat_period_s:
-            raise ValueError("LinkConfig.peer_watchdog_s must exceed heartbeat_period_s")
+        _check_link_times(self, "peer_watchdog_s")
         if not 0 <= self.device_id <= 255:
             raise ValueError(f"LinkConfig.device_id must be 0..255, got {self.device_id}")
+
+
+def _check_link_times(config: LinkConfig | ModbusTiming, watchdog: str) -> None:
+    """The link's times must be positive and the peer watchdog longer than the heartbeat."""
+    owner = type(config).__name__
+    for name in (
+        "request_timeout_s",
+        "connect_timeout_s",
+        "heartbeat_period_s",
+        watchdog,
+        "backoff_initial_s",
+        "backoff_max_s",
+    ):
+        value = getattr(config, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{owner}.{name} must be a positive number, got {value!r}")
+    if getattr(config, watchdog) <= config.heartbeat_period_s:
+        raise ValueError(f"{owner}.{watchdog} must exceed heartbeat_period_s")
+
+
+@dataclass(frozen=True)
+class ModbusTiming:
+    """The timing of a Modbus motion driver (gantry, SCARA), in seconds.
+
+    ``request_timeout_s`` bounds one Modbus request; ``connect_timeout_s`` one connect
+    attempt; the driver writes its heartbeat every ``heartbeat_period_s`` and the peer's must
+    change within ``watchdog_s``; reconnect delays start at ``backoff_initial_s`` and double up
+    to ``backoff_max_s``; the status is polled every ``poll_period_s`` while a command runs,
+    and a command's echo must arrive within ``ack_timeout_s``.
+    """
+
+    request_timeout_s: float = 0.5
+    connect_timeout_s: float = 1.0
+    heartbeat_period_s: float = 0.1
+    watchdog_s: float = 1.0
+    backoff_initial_s: float = 0.05
+    backoff_max_s: float = 2.0
+    poll_period_s: float = 0.005
+    ack_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_link_times(self, "watchdog_s")
+
+    def link_config(
+        self, host: str, port: int, *, device_id: int, name: str, identity: tuple[int, ...]
+    ) -> LinkConfig:
+        """The :class:`LinkConfig` of a device at ``host``:``port`` with these times."""
+        return LinkConfig(
+            host=host,
+            port=port,
+            device_id=device_id,
+            name=name,
+            request_timeout_s=self.request_timeout_s,
+            connect_timeout_s=self.connect_timeout_s,
+            heartbeat_period_s=self.heartbeat_period_s,
+            peer_watchdog_s=self.watchdog_s,
+            backoff_initial_s=self.backoff_initial_s,
+            backoff_max_s=self.backoff_max_s,
+            identity=identity,
+        )
+
+
+DEFAULT_TIMING = ModbusTiming()
+"""The drivers' default timing."""
+
+
+def check_speed_pct(speed_pct: int) -> int:
+    """``speed_pct`` if it is 1..100 (percent of the taught speed), else ValueError."""
+    if not 1 <= speed_pct <= 100:
+        raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
+    return speed_pct
 
 
 _Op = Callable[[AsyncModbusTcpClient], Awaitable[ModbusPDU]]
@@ -843,13 +902,27 @@ class HandshakeDriver(ABC, Generic[S]):
     """
 
     device: str = "device"
+    """The device's name in error messages."""
+    link_name: str = "modbus"
+    """The link's name (:attr:`LinkConfig.name`)."""
 
     def __init__(
-        self, link: ModbusLink, *, poll_period_s: float = 0.005, ack_timeout_s: float = 0.5
+        self,
+        host: str,
+        port: int,
+        *,
+        device_id: int,
+        identity: tuple[int, ...],
+        timing: ModbusTiming,
+        speed_pct: int,
     ) -> None:
-        self.link = link
-        self.poll_period_s = poll_period_s
-        self.ack_timeout_s = ack_timeout_s
+        config = timing.link_config(
+            host, port, device_id=device_id, name=self.link_name, identity=identity
+        )
+        self.link = ModbusLink(config)
+        self.poll_period_s = timing.poll_period_s
+        self.ack_timeout_s = timing.ack_timeout_s
+        self.speed_pct = check_speed_pct(speed_pct)
         self._lock = asyncio.Lock()
         self._last: S | None = None
 

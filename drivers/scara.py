@@ -18,6 +18,7 @@ from drivers.errors import AxisAlarm, CommandTimeout, LimitError, ProtocolError
 from drivers.modbus import (
     COMMON_ALARMS,
     COUNTS_PER_UNIT,
+    DEFAULT_TIMING,
     HEADER_COUNT,
     MAP_VERSION,
     STATUS_COUNT,
@@ -26,8 +27,7 @@ from drivers.modbus import (
     CommandParams,
     Deadline,
     HandshakeDriver,
-    LinkConfig,
-    ModbusLink,
+    ModbusTiming,
     StatusBit,
     StatusHeader,
     check_reserved,
@@ -168,6 +168,7 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
     """
 
     device = "SCARA"
+    link_name = "SCARA"
 
     def __init__(
         self,
@@ -178,38 +179,20 @@ class ModbusScara(HandshakeDriver[ScaraFrame]):
         joint_limits: JointLimits | None = None,
         tolerance: float = 0.01,
         speed_pct: int = 100,
-        request_timeout_s: float = 0.5,
-        connect_timeout_s: float = 1.0,
-        heartbeat_period_s: float = 0.1,
-        watchdog_s: float = 1.0,
-        backoff_initial_s: float = 0.05,
-        backoff_max_s: float = 2.0,
-        poll_period_s: float = 0.005,
-        ack_timeout_s: float = 0.5,
+        timing: ModbusTiming = DEFAULT_TIMING,
     ) -> None:
-        if not 1 <= speed_pct <= 100:
-            raise ValueError(f"speed_pct must be 1..100, got {speed_pct}")
+        super().__init__(
+            host,
+            port,
+            device_id=device_id,
+            identity=(SCARA_MAP_ID, MAP_VERSION),
+            timing=timing,
+            speed_pct=speed_pct,
+        )
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
-        link = ModbusLink(
-            LinkConfig(
-                host=host,
-                port=port,
-                device_id=device_id,
-                name="SCARA",
-                request_timeout_s=request_timeout_s,
-                connect_timeout_s=connect_timeout_s,
-                heartbeat_period_s=heartbeat_period_s,
-                peer_watchdog_s=watchdog_s,
-                backoff_initial_s=backoff_initial_s,
-                backoff_max_s=backoff_max_s,
-                identity=(SCARA_MAP_ID, MAP_VERSION),
-            )
-        )
-        super().__init__(link, poll_period_s=poll_period_s, ack_timeout_s=ack_timeout_s)
         self.joint_limits = joint_limits or JointLimits()
         self.tolerance = tolerance
-        self.speed_pct = speed_pct
 
     def _decode(self, words: Sequence[int]) -> ScaraFrame:
         return decode_scara_status(words)

@@ -41,12 +41,14 @@ def _nominal(feature: str, world: World, load: Load, arm_pose: int = 0) -> np.nd
     return np.round(truth) + np.random.default_rng(world.seed).normal(0.0, 1.0, 3)
 
 
-def _scans(renderer: StripeRenderer, load: Load, poses: list[tuple[np.ndarray, float]],
-           arm_pose: int = 1) -> list[StripeScan]:
+def _scans(
+    renderer: StripeRenderer, load: Load, poses: list[tuple[np.ndarray, float]], arm_pose: int = 1
+) -> list[StripeScan]:
     out = []
     for q, r_deg in poses:
-        res = renderer.render(GantryPosition(q[0], q[0], q[1], q[2], r_deg), load,
-                              arm_pose=arm_pose)
+        res = renderer.render(
+            GantryPosition(q[0], q[0], q[1], q[2], r_deg), load, arm_pose=arm_pose
+        )
         out.append(StripeScan.from_stripe(extract_stripe(res.image), q, r_deg))
     return out
 
@@ -54,39 +56,49 @@ def _scans(renderer: StripeRenderer, load: Load, poses: list[tuple[np.ndarray, f
 def _setup(seed: int) -> tuple[World, Load, StripeRenderer, SensorModel]:
     world = World(seed=seed, installation_errors=InstallationErrors.none())
     sensor = SensorTruth.random(np.random.default_rng([seed, 3]))
-    return world, world.load(world.part), StripeRenderer(world, sensor, seed=seed), \
-        model_from_truth(sensor)
+    return (
+        world,
+        world.load(world.part),
+        StripeRenderer(world, sensor, seed=seed),
+        model_from_truth(sensor),
+    )
 
 
 def _flange(seed: int, feature: str) -> tuple[FeatureResult, np.ndarray]:
     world, load, renderer, model = _setup(seed)
     nominal = _nominal(feature, world, load)
-    res = measure_flange(_scans(renderer, load, flange_sweep(nominal)), model,
-                         feature=feature, nominal_mm=nominal)
+    res = measure_flange(
+        _scans(renderer, load, flange_sweep(nominal)), model, feature=feature, nominal_mm=nominal
+    )
     return res, world.true_points_cell_mm(load)[feature]
 
 
 def _pad(seed: int, arm: str, pose: int) -> tuple[FeatureResult, np.ndarray]:
     world, load, renderer, model = _setup(seed)
     nominal = _nominal(arm, world, load, pose)
-    res = measure_pad(_scans(renderer, load, pad_sweep(nominal), pose), model,
-                      feature=f"{arm}.{pose}")
+    res = measure_pad(
+        _scans(renderer, load, pad_sweep(nominal), pose), model, feature=f"{arm}.{pose}"
+    )
     return res, world.true_points_cell_mm(load)[f"{arm}.{pose}"]
 
 
-def _coverage(results: list[tuple[FeatureResult, np.ndarray]]) -> tuple[float, np.ndarray,
-                                                                         np.ndarray]:
+def _coverage(
+    results: list[tuple[FeatureResult, np.ndarray]],
+) -> tuple[float, np.ndarray, np.ndarray]:
     err = np.array([r.centre_mm - t for r, t in results])
     u = np.array([r.std_mm for r, _ in results])
     z = err / u
     return float(np.mean(np.abs(z) <= 3.0)), err, z
 
 
-def _check(results: list[tuple[FeatureResult, np.ndarray]], max_err_mm: float,
-           min_spread: float) -> None:
+def _check(
+    results: list[tuple[FeatureResult, np.ndarray]], max_err_mm: float, min_spread: float
+) -> None:
     cov, err, z = _coverage(results)
-    print(f"\n{len(results)} features: coverage |e| <= 3u {cov:.3f}, RMS error (x, y, z) "
-          f"{np.sqrt(np.mean(err ** 2, axis=0))} mm, RMS e/u {np.sqrt(np.mean(z ** 2, axis=0))}")
+    print(
+        f"\n{len(results)} features: coverage |e| <= 3u {cov:.3f}, RMS error (x, y, z) "
+        f"{np.sqrt(np.mean(err**2, axis=0))} mm, RMS e/u {np.sqrt(np.mean(z**2, axis=0))}"
+    )
     assert cov >= 0.97, (cov, err, z)
     assert np.abs(err).max() < max_err_mm
     # the uncertainties are not inflated to pass: the normalized errors have real spread in
@@ -116,8 +128,12 @@ def test_arm_pad_centres_match_the_truth_within_their_uncertainty() -> None:
 def test_flange_and_pad_centres_many_seeds() -> None:
     flanges = [_flange(seed, k) for seed in range(100, 140) for k in FLANGE_IDS]
     _check(flanges, 0.05, 0.5)
-    pads = [_pad(seed, arm, pose) for seed in range(100, 110) for arm in ("P5", "P6")
-            for pose in (1, 2, 3)]
+    pads = [
+        _pad(seed, arm, pose)
+        for seed in range(100, 110)
+        for arm in ("P5", "P6")
+        for pose in (1, 2, 3)
+    ]
     _check(pads, 0.06, 0.12)
 
 
@@ -146,8 +162,7 @@ def test_a_sweep_that_misses_the_hole_is_a_measurement_error() -> None:
     world, load, renderer, model = _setup(6)
     nominal = _nominal("P2", world, load)
     # all stripes on one side of the hole centre: the edge covers less than half the circle
-    poses = [(q + np.array([0.0, 6.0, 0.0]), r) for q, r in flange_sweep(nominal,
-                                                                         half_span_mm=3.0)]
+    poses = [(q + np.array([0.0, 6.0, 0.0]), r) for q, r in flange_sweep(nominal, half_span_mm=3.0)]
     with pytest.raises(FeatureMeasurementError, match=r"half the circle|hole shows"):
         measure_flange(_scans(renderer, load, poses), model, feature="P2", nominal_mm=nominal)
     far = [(q + np.array([0.0, 20.0, 0.0]), r) for q, r in flange_sweep(nominal)]

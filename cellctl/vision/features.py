@@ -81,12 +81,17 @@ class StripeScan:
     rows: bool = False
 
     @classmethod
-    def from_stripe(cls, stripe: StripeLike, readings_mm: ArrayLike, r_deg: float = 0.0
-                    ) -> StripeScan:
-        return cls(np.asarray(stripe.position, dtype=np.float64),
-                   np.asarray(stripe.valid, dtype=bool),
-                   np.asarray(readings_mm, dtype=np.float64).reshape(3), float(r_deg),
-                   np.asarray(stripe.index), bool(stripe.rows))
+    def from_stripe(
+        cls, stripe: StripeLike, readings_mm: ArrayLike, r_deg: float = 0.0
+    ) -> StripeScan:
+        return cls(
+            np.asarray(stripe.position, dtype=np.float64),
+            np.asarray(stripe.valid, dtype=bool),
+            np.asarray(readings_mm, dtype=np.float64).reshape(3),
+            float(r_deg),
+            np.asarray(stripe.index),
+            bool(stripe.rows),
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,7 +111,7 @@ class PlaneFit:
     def height_std_at(self, point_mm: ArrayLike) -> float:
         """Standard uncertainty (mm) of the plane's position along its normal at a point."""
         d = self.basis @ (np.asarray(point_mm, dtype=np.float64) - self.centroid_mm)
-        return float(np.sqrt(self.offset_std_mm ** 2 + d @ self.normal_cov @ d))
+        return float(np.sqrt(self.offset_std_mm**2 + d @ self.normal_cov @ d))
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,11 +142,18 @@ class FeatureResult:
 
     def to_json(self) -> dict[str, object]:
         """Plain JSON-ready summary (mm)."""
-        return {"feature": self.feature, "centre_mm": self.centre_mm.tolist(),
-                "std_mm": self.std_mm.tolist(), "covariance_mm2": self.covariance_mm2.tolist(),
-                "n_points": self.n_points, "n_edge_points": self.n_edge_points,
-                "rejected": dict(self.rejected), "plane_rms_mm": self.plane.rms_mm,
-                "edge_rms_mm": self.edge_rms_mm, "radius_mm": self.radius_mm}
+        return {
+            "feature": self.feature,
+            "centre_mm": self.centre_mm.tolist(),
+            "std_mm": self.std_mm.tolist(),
+            "covariance_mm2": self.covariance_mm2.tolist(),
+            "n_points": self.n_points,
+            "n_edge_points": self.n_edge_points,
+            "rejected": dict(self.rejected),
+            "plane_rms_mm": self.plane.rms_mm,
+            "edge_rms_mm": self.edge_rms_mm,
+            "radius_mm": self.radius_mm,
+        }
 
 
 # ------------------------------------------------------------------------------ stripes
@@ -163,15 +175,23 @@ def _runs(valid: BoolArray) -> NDArray[np.intp]:
 
 
 def _triangulate_scans(
-    scans: Sequence[StripeScan], model: SensorModel, min_run: int, counts: Counter[str],
+    scans: Sequence[StripeScan],
+    model: SensorModel,
+    min_run: int,
+    counts: Counter[str],
 ) -> list[tuple[FloatArray, BoolArray, NDArray[np.intp], StripeScan]]:
     out = []
     for scan in scans:
         pos = np.asarray(scan.position_px, dtype=np.float64)
         valid = np.asarray(scan.valid, dtype=bool) & np.isfinite(pos)
         counts["invalid_column"] += int(pos.size - np.count_nonzero(valid))
-        pts = model.stripe_to_cell(np.where(valid, pos, np.nan), scan.readings_mm, scan.r_deg,
-                                   rows=scan.rows, index=scan.index)
+        pts = model.stripe_to_cell(
+            np.where(valid, pos, np.nan),
+            scan.readings_mm,
+            scan.r_deg,
+            rows=scan.rows,
+            index=scan.index,
+        )
         ok = valid & np.all(np.isfinite(pts), axis=1)
         counts["no_intersection"] += int(np.count_nonzero(valid & ~ok))
         runs = _runs(ok)
@@ -203,15 +223,17 @@ def fit_plane(points_mm: ArrayLike) -> PlaneFit:
     var = float(h @ h) / dof
     m = np.column_stack([uv, np.ones(p.shape[0])])
     cov = var * np.linalg.inv(m.T @ m)
-    return PlaneFit(c, n, basis, float(np.sqrt(var)), cov[:2, :2], float(np.sqrt(cov[2, 2])),
-                    int(p.shape[0]))
+    return PlaneFit(
+        c, n, basis, float(np.sqrt(var)), cov[:2, :2], float(np.sqrt(cov[2, 2])), int(p.shape[0])
+    )
 
 
 def _robust_plane(points: FloatArray, counts: Counter[str]) -> tuple[PlaneFit, BoolArray]:
     if points.shape[0] < _MIN_PLANE_POINTS:
         raise FeatureMeasurementError(
             f"too few valid stripe points for the surface plane: {points.shape[0]} "
-            f"(need {_MIN_PLANE_POINTS}); rejected so far: {dict(counts)}")
+            f"(need {_MIN_PLANE_POINTS}); rejected so far: {dict(counts)}"
+        )
     keep = np.ones(points.shape[0], dtype=bool)
     for _ in range(3):
         pl = fit_plane(points[keep])
@@ -224,7 +246,8 @@ def _robust_plane(points: FloatArray, counts: Counter[str]) -> tuple[PlaneFit, B
         if np.count_nonzero(keep) < _MIN_PLANE_POINTS:
             raise FeatureMeasurementError(
                 f"too few stripe points on the surface plane after outlier rejection: "
-                f"{np.count_nonzero(keep)} of {points.shape[0]}")
+                f"{np.count_nonzero(keep)} of {points.shape[0]}"
+            )
     counts["off_plane"] += int(np.count_nonzero(~keep))
     return fit_plane(points[keep]), keep
 
@@ -251,13 +274,21 @@ def _serial_inflation(runs: Sequence[FloatArray], plane: PlaneFit, max_lag: int 
 
 def _inflated(plane: PlaneFit, runs: Sequence[FloatArray]) -> PlaneFit:
     f = _serial_inflation(runs, plane)
-    return replace(plane, normal_cov=plane.normal_cov * f,
-                   offset_std_mm=plane.offset_std_mm * float(np.sqrt(f)))
+    return replace(
+        plane,
+        normal_cov=plane.normal_cov * f,
+        offset_std_mm=plane.offset_std_mm * float(np.sqrt(f)),
+    )
 
 
 def _chords(
-    scans: Sequence[StripeScan], model: SensorModel, *, min_run: int, min_gap_mm: float,
-    near_mm: FloatArray | None, counts: Counter[str],
+    scans: Sequence[StripeScan],
+    model: SensorModel,
+    *,
+    min_run: int,
+    min_gap_mm: float,
+    near_mm: FloatArray | None,
+    counts: Counter[str],
 ) -> list[_Chord]:
     """Per stripe: its plane points and, if the stripe has an interior gap of at least
     ``min_gap_mm`` (the hole), the two points bounding it (else None)."""
@@ -288,7 +319,7 @@ def _chords(
 
 def _kasa(xy: FloatArray) -> FloatArray:
     a = np.column_stack([2 * xy, np.ones(xy.shape[0])])
-    b = np.sum(xy ** 2, axis=1)
+    b = np.sum(xy**2, axis=1)
     sol = np.linalg.lstsq(a, b, rcond=None)[0]
     r = np.sqrt(max(sol[2] + sol[0] ** 2 + sol[1] ** 2, 0.0))
     return np.array([sol[0], sol[1], r])
@@ -299,8 +330,9 @@ def fit_circle_2d(xy_mm: ArrayLike) -> tuple[FloatArray, FloatArray, float]:
     (residual-scaled, N - 3 dof) and the RMS radial residual (mm)."""
     xy = np.asarray(xy_mm, dtype=np.float64).reshape(-1, 2)
     if xy.shape[0] < 4:
-        raise FeatureMeasurementError(f"a circle fit needs at least 4 edge points, got "
-                                      f"{xy.shape[0]}")
+        raise FeatureMeasurementError(
+            f"a circle fit needs at least 4 edge points, got {xy.shape[0]}"
+        )
     start = _kasa(xy)
 
     def resid(p: FloatArray) -> FloatArray:
@@ -323,9 +355,15 @@ def fit_circle_2d(xy_mm: ArrayLike) -> tuple[FloatArray, FloatArray, float]:
 
 
 def measure_flange(
-    scans: Sequence[StripeScan], model: SensorModel, *, feature: str = "flange",
-    nominal_mm: ArrayLike | None = None, min_run: int = 5, min_gap_mm: float = 2.0,
-    min_chord_fraction: float = 0.3, edge_sigmas: float = 4.0,
+    scans: Sequence[StripeScan],
+    model: SensorModel,
+    *,
+    feature: str = "flange",
+    nominal_mm: ArrayLike | None = None,
+    min_run: int = 5,
+    min_gap_mm: float = 2.0,
+    min_chord_fraction: float = 0.3,
+    edge_sigmas: float = 4.0,
 ) -> FeatureResult:
     """The centre of a flange hole (cell/readings frame, mm) from a sweep across it.
 
@@ -338,16 +376,18 @@ def measure_flange(
     """
     counts: Counter[str] = Counter()
     near = None if nominal_mm is None else np.asarray(nominal_mm, dtype=np.float64).reshape(3)
-    chords = _chords(scans, model, min_run=min_run, min_gap_mm=min_gap_mm, near_mm=near,
-                     counts=counts)
-    all_pts = (np.vstack([c.points for c in chords]) if chords else np.zeros((0, 3)))
+    chords = _chords(
+        scans, model, min_run=min_run, min_gap_mm=min_gap_mm, near_mm=near, counts=counts
+    )
+    all_pts = np.vstack([c.points for c in chords]) if chords else np.zeros((0, 3))
     plane, _keep = _robust_plane(all_pts, counts)
     plane = _inflated(plane, [c.points for c in chords])
     with_gap = [c for c in chords if c.ends is not None]
     if len(with_gap) < _MIN_CHORDS:
         raise FeatureMeasurementError(
             f"{feature}: the hole shows in {len(with_gap)} stripe(s) (need {_MIN_CHORDS}); "
-            f"{len(chords)} stripe(s) with points, rejected points: {dict(counts)}")
+            f"{len(chords)} stripe(s) with points, rejected points: {dict(counts)}"
+        )
     ends = np.stack([c.ends for c in with_gap if c.ends is not None])  # (k, 2, 3)
     lengths = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
     tangent = lengths < min_chord_fraction * lengths.max()
@@ -360,7 +400,8 @@ def measure_flange(
     if edge.shape[0] < _MIN_EDGE_POINTS:
         raise FeatureMeasurementError(
             f"{feature}: too few hole edge points: {edge.shape[0]} (need {_MIN_EDGE_POINTS}); "
-            f"rejected: {dict(counts)}")
+            f"rejected: {dict(counts)}"
+        )
     xy = (edge - plane.centroid_mm) @ plane.basis.T
     keep = np.ones(xy.shape[0], dtype=bool)
     for _ in range(3):
@@ -380,10 +421,18 @@ def measure_flange(
     cov3 = b @ cov[:2, :2] @ b.T
     cov3 = cov3 + np.outer(plane.normal, plane.normal) * plane.height_std_at(centre) ** 2
     n_used = plane.n_points + int(np.count_nonzero(keep))
-    return FeatureResult(feature, centre, cov3, n_used, int(np.count_nonzero(keep)),
-                         _counts(counts), plane, rms, float(circ[2]),
-                         {"radius_std_mm": float(np.sqrt(cov[2, 2])),
-                          "chords": float(np.count_nonzero(~tangent))})
+    return FeatureResult(
+        feature,
+        centre,
+        cov3,
+        n_used,
+        int(np.count_nonzero(keep)),
+        _counts(counts),
+        plane,
+        rms,
+        float(circ[2]),
+        {"radius_std_mm": float(np.sqrt(cov[2, 2])), "chords": float(np.count_nonzero(~tangent))},
+    )
 
 
 def _check_coverage(xy: FloatArray, circ: FloatArray, feature: str) -> None:
@@ -392,7 +441,8 @@ def _check_coverage(xy: FloatArray, circ: FloatArray, feature: str) -> None:
     if gaps.max() > np.pi:
         raise FeatureMeasurementError(
             f"{feature}: the hole edge points cover less than half the circle (largest gap "
-            f"{np.degrees(gaps.max()):.0f} deg): the sweep missed the hole centre")
+            f"{np.degrees(gaps.max()):.0f} deg): the sweep missed the hole centre"
+        )
 
 
 def _counts(c: Counter[str]) -> dict[str, int]:
@@ -400,8 +450,12 @@ def _counts(c: Counter[str]) -> dict[str, int]:
 
 
 def measure_pad(
-    scans: Sequence[StripeScan], model: SensorModel, *, feature: str = "arm",
-    min_run: int = 5, min_chords: int = 3,
+    scans: Sequence[StripeScan],
+    model: SensorModel,
+    *,
+    feature: str = "arm",
+    min_run: int = 5,
+    min_chords: int = 3,
 ) -> FeatureResult:
     """The centre of a lower-arm pad (cell/readings frame, mm).
 
@@ -426,18 +480,25 @@ def measure_pad(
         plane_pts.append(pts[a:b])
         fam.setdefault(round(scan.r_deg % 180.0, 3), []).append(np.vstack([pts[a], pts[b - 1]]))
         step.setdefault(round(scan.r_deg % 180.0, 3), []).append(
-            float(np.median(np.linalg.norm(np.diff(pts[a:b], axis=0), axis=1))))
+            float(np.median(np.linalg.norm(np.diff(pts[a:b], axis=0), axis=1)))
+        )
     all_pts = np.vstack(plane_pts) if plane_pts else np.zeros((0, 3))
     plane, _ = _robust_plane(all_pts, counts)
     plane = _inflated(plane, plane_pts)
     if len(fam) != 2 or min(len(v) for v in fam.values()) < min_chords:
         raise FeatureMeasurementError(
             f"{feature}: need two families of at least {min_chords} stripes across the pad "
-            f"(R = 0 and 90 deg), got {({k: len(v) for k, v in fam.items()})}; rejected "
-            f"points: {dict(counts)}")
-    lines = [_line2d((0.5 * (np.stack(fam[k])[:, 0] + np.stack(fam[k])[:, 1])
-                      - plane.centroid_mm) @ plane.basis.T, float(np.median(step[k])))
-             for k in sorted(fam)]
+            f"(R = 0 and 90 deg), got { ({k: len(v) for k, v in fam.items()}) }; rejected "
+            f"points: {dict(counts)}"
+        )
+    lines = [
+        _line2d(
+            (0.5 * (np.stack(fam[k])[:, 0] + np.stack(fam[k])[:, 1]) - plane.centroid_mm)
+            @ plane.basis.T,
+            float(np.median(step[k])),
+        )
+        for k in sorted(fam)
+    ]
     nrm = np.vstack([ln.normal for ln in lines])
     if abs(float(np.linalg.det(nrm))) < 0.1:
         raise FeatureMeasurementError(f"{feature}: the two stripe families are nearly parallel")
@@ -447,12 +508,10 @@ def measure_pad(
     cov2d = ninv @ np.diag([ln.offset_var_at(xy) for ln in lines]) @ ninv.T
     centre = plane.centroid_mm + xy @ plane.basis
     b = plane.basis.T
-    cov3 = b @ cov2d @ b.T + np.outer(plane.normal, plane.normal) * plane.height_std_at(
-        centre) ** 2
+    cov3 = b @ cov2d @ b.T + np.outer(plane.normal, plane.normal) * plane.height_std_at(centre) ** 2
     n_edge = 2 * sum(len(v) for v in fam.values())
     rms = float(np.sqrt(np.mean([ln.var for ln in lines])))
-    return FeatureResult(feature, centre, cov3, plane.n_points, n_edge, _counts(counts), plane,
-                         rms)
+    return FeatureResult(feature, centre, cov3, plane.n_points, n_edge, _counts(counts), plane, rms)
 
 
 @dataclass(frozen=True, eq=False)
@@ -471,8 +530,9 @@ class _Line2D:
         plus the run ends' column quantization, which parallel stripes share (their ends fall
         on nearly the same fraction of a column) and so does not average out."""
         t0 = float((xy - self.centroid) @ self.direction)
-        return (self.var / self.n + self.var * t0 ** 2 / max(self.sum_t2, 1e-12)
-                + self.quantization_var)
+        return (
+            self.var / self.n + self.var * t0**2 / max(self.sum_t2, 1e-12) + self.quantization_var
+        )
 
 
 def _line2d(xy: FloatArray, column_step_mm: float) -> _Line2D:
@@ -485,15 +545,16 @@ def _line2d(xy: FloatArray, column_step_mm: float) -> _Line2D:
     var = float(w @ w) / max(xy.shape[0] - 2, 1)
     # each run end is uniform within one column: variance step^2 / 12; a midpoint halves the
     # sum of two such ends
-    q_var = column_step_mm ** 2 / 12.0 / 2.0
+    q_var = column_step_mm**2 / 12.0 / 2.0
     return _Line2D(c, vt[0], vt[1], var, int(xy.shape[0]), float(t @ t), q_var)
 
 
 # ------------------------------------------------------------------------------ sweep plans
 
 
-def flange_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 11.5, step_mm: float = 1.5
-                 ) -> list[tuple[FloatArray, float]]:
+def flange_sweep(
+    nominal_mm: ArrayLike, *, half_span_mm: float = 11.5, step_mm: float = 1.5
+) -> list[tuple[FloatArray, float]]:
     """Gantry poses (readings (x, y, z) mm, R deg) of a sweep across a flange hole expected at
     ``nominal_mm`` (cell/readings frame): the stripe (along x at R = 0) stepped in y over
     ``+-half_span_mm``. The span must exceed the hole radius so that both ends of the hole's
@@ -505,8 +566,9 @@ def flange_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 11.5, step_mm: 
     return [(c + np.array([0.0, k * step_mm, 0.0]), 0.0) for k in range(-n, n + 1)]
 
 
-def pad_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 15.0, step_mm: float = 3.0
-              ) -> list[tuple[FloatArray, float]]:
+def pad_sweep(
+    nominal_mm: ArrayLike, *, half_span_mm: float = 15.0, step_mm: float = 3.0
+) -> list[tuple[FloatArray, float]]:
     """Gantry poses (readings mm, R deg) for :func:`measure_pad`: stripes along x (R = 0)
     stepped in y, then along y (R = 90 deg) stepped in x, over ``+-half_span_mm`` about the
     pad centre expected at ``nominal_mm``. The span must stay inside the pad (half size
@@ -516,5 +578,6 @@ def pad_sweep(nominal_mm: ArrayLike, *, half_span_mm: float = 15.0, step_mm: flo
     c = np.asarray(nominal_mm, dtype=np.float64).reshape(3)
     n = int(np.floor(half_span_mm / step_mm))
     ks = np.arange(-n, n + 1) * step_mm
-    return ([(c + np.array([0.0, k, 0.0]), 0.0) for k in ks]
-            + [(c + np.array([k, 0.0, 0.0]), 90.0) for k in ks])
+    return [(c + np.array([0.0, k, 0.0]), 0.0) for k in ks] + [
+        (c + np.array([k, 0.0, 0.0]), 90.0) for k in ks
+    ]

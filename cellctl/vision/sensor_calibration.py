@@ -91,7 +91,8 @@ def find_board(image: NDArray[np.generic], board: BoardSpec) -> NDArray[np.float
     elif img.dtype != np.uint8:
         raise CalibrationError(f"a board frame must be uint8 or uint16, got {img.dtype}")
     ok, corners = cv2.findChessboardCorners(
-        img, board.inner, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        img, board.inner, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    )
     if not ok:
         return None
     refined = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), _SUBPIX_CRITERIA)
@@ -118,7 +119,10 @@ class IntrinsicsCalibration:
 
 
 def calibrate_intrinsics(
-    frames: Sequence[NDArray[np.generic]], board: BoardSpec, *, fix_k3: bool = True,
+    frames: Sequence[NDArray[np.generic]],
+    board: BoardSpec,
+    *,
+    fix_k3: bool = True,
 ) -> IntrinsicsCalibration:
     """Camera matrix and distortion from chessboard frames (see the module docstring)."""
     if not frames:
@@ -135,17 +139,26 @@ def calibrate_intrinsics(
         obj.append(board.object_points())
         img.append(c)
     if len(obj) < _MIN_VIEWS:
-        raise CalibrationError(f"the board was found in {len(obj)} of {len(frames)} frames; "
-                               f"need at least {_MIN_VIEWS}")
+        raise CalibrationError(
+            f"the board was found in {len(obj)} of {len(frames)} frames; need at least {_MIN_VIEWS}"
+        )
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     rms, k, d, _r, _t, std_in, _std_ex, per_view = cv2.calibrateCameraExtended(
-        obj, img, (int(w), int(h)), np.eye(3), np.zeros(5), flags=flags)
+        obj, img, (int(w), int(h)), np.eye(3), np.zeros(5), flags=flags
+    )
     std = np.asarray(std_in, dtype=np.float64).ravel()
-    intr = CameraIntrinsics(np.asarray(k, dtype=np.float64),
-                            np.asarray(d, dtype=np.float64).ravel()[:5], int(w), int(h))
-    return IntrinsicsCalibration(intr, float(rms), std[:4], std[4:9],
-                                 np.asarray(per_view, dtype=np.float64).ravel(), len(obj),
-                                 tuple(rejected))
+    intr = CameraIntrinsics(
+        np.asarray(k, dtype=np.float64), np.asarray(d, dtype=np.float64).ravel()[:5], int(w), int(h)
+    )
+    return IntrinsicsCalibration(
+        intr,
+        float(rms),
+        std[:4],
+        std[4:9],
+        np.asarray(per_view, dtype=np.float64).ravel(),
+        len(obj),
+        tuple(rejected),
+    )
 
 
 # ------------------------------------------------------------------------------ laser plane
@@ -167,29 +180,39 @@ class LaserPlaneCalibration:
     rejected: dict[str, int] = field(default_factory=dict)
 
 
-def _plate_points(intr: CameraIntrinsics, board_img: NDArray[np.generic], stripe: StripeLike,
-                  board: BoardSpec) -> FloatArray | None:
+def _plate_points(
+    intr: CameraIntrinsics, board_img: NDArray[np.generic], stripe: StripeLike, board: BoardSpec
+) -> FloatArray | None:
     corners = find_board(board_img, board)
     if corners is None:
         return None
-    ok, rvec, tvec = cv2.solvePnP(board.object_points(), corners, intr.camera_matrix,
-                                  intr.dist_coeffs, flags=cv2.SOLVEPNP_ITERATIVE)
+    ok, rvec, tvec = cv2.solvePnP(
+        board.object_points(),
+        corners,
+        intr.camera_matrix,
+        intr.dist_coeffs,
+        flags=cv2.SOLVEPNP_ITERATIVE,
+    )
     if not ok:
         return None
     r = Rotation.from_rotvec(np.asarray(rvec, dtype=np.float64).ravel()).as_matrix()
     n = r[:, 2]
     plate = LaserPlane(n, float(n @ np.asarray(tvec, dtype=np.float64).ravel()))
     pos = np.where(np.asarray(stripe.valid, dtype=bool), np.asarray(stripe.position), np.nan)
-    uv = stripe_pixels(pos, rows=bool(getattr(stripe, "rows", False)),
-                       index=getattr(stripe, "index", None))
+    uv = stripe_pixels(
+        pos, rows=bool(getattr(stripe, "rows", False)), index=getattr(stripe, "index", None)
+    )
     pts = intersect_rays_plane(intr.rays(uv), plate)
     out: FloatArray = pts[np.all(np.isfinite(pts), axis=1)]
     return out
 
 
 def calibrate_laser_plane(
-    intrinsics: CameraIntrinsics, views: Sequence[tuple[NDArray[np.generic], StripeLike]],
-    board: BoardSpec, *, min_points_per_pose: int = 50,
+    intrinsics: CameraIntrinsics,
+    views: Sequence[tuple[NDArray[np.generic], StripeLike]],
+    board: BoardSpec,
+    *,
+    min_points_per_pose: int = 50,
 ) -> LaserPlaneCalibration:
     """The laser sheet (camera frame) from plate poses: each view is (board frame, extracted
     stripe on the plate in the same pose). See the module docstring."""
@@ -205,8 +228,10 @@ def calibrate_laser_plane(
             continue
         groups.append(pts)
     if len(groups) < 3:
-        raise CalibrationError(f"laser plane: {len(groups)} usable plate pose(s) of "
-                               f"{len(views)} (need 3, at different heights); rejected {counts}")
+        raise CalibrationError(
+            f"laser plane: {len(groups)} usable plate pose(s) of "
+            f"{len(views)} (need 3, at different heights); rejected {counts}"
+        )
     allp = np.vstack(groups)
     keep = np.ones(allp.shape[0], dtype=bool)
     try:
@@ -226,8 +251,9 @@ def calibrate_laser_plane(
     # the plate heights must spread the points across the sheet, not along one line
     spread = np.linalg.svd(allp[keep] - allp[keep].mean(0), compute_uv=False)
     if spread[1] < 1e-3 * spread[0]:
-        raise CalibrationError("laser plane: the stripe points are nearly collinear; put the "
-                               "plate at several heights")
+        raise CalibrationError(
+            "laser plane: the stripe points are nearly collinear; put the plate at several heights"
+        )
     plane = LaserPlane(pl.normal, float(pl.normal @ pl.centroid_mm))
     # residual-based uncertainty
     tilt_std = np.sqrt(np.diag(pl.normal_cov))
@@ -238,7 +264,7 @@ def calibrate_laser_plane(
         normals, dists = [], []
         for i in range(len(groups)):
             m = keep.copy()
-            m[bounds[i]:bounds[i + 1]] = False
+            m[bounds[i] : bounds[i + 1]] = False
             pj = fit_plane(allp[m])
             nj = pj.normal if pj.normal @ plane.normal > 0 else -pj.normal
             normals.append(nj)
@@ -249,8 +275,15 @@ def calibrate_laser_plane(
         jk_dist = float(np.sqrt((g - 1) / g * np.sum((np.array(dists) - np.mean(dists)) ** 2)))
         tilt_std = np.maximum(tilt_std, jk_tilt)
         dist_std = max(dist_std, jk_dist)
-    return LaserPlaneCalibration(plane, pl.rms_mm, np.degrees(tilt_std), float(dist_std),
-                                 int(np.count_nonzero(keep)), len(groups), counts)
+    return LaserPlaneCalibration(
+        plane,
+        pl.rms_mm,
+        np.degrees(tilt_std),
+        float(dist_std),
+        int(np.count_nonzero(keep)),
+        len(groups),
+        counts,
+    )
 
 
 # ------------------------------------------------------------------------------ hand-eye
@@ -272,8 +305,12 @@ class HandEyeCalibration:
 
 
 def calibrate_hand_eye(
-    intrinsics: CameraIntrinsics, laser: LaserPlane, scans: Sequence[StripeScan], *,
-    sphere_centre_mm: ArrayLike, sphere_radius_mm: float,
+    intrinsics: CameraIntrinsics,
+    laser: LaserPlane,
+    scans: Sequence[StripeScan],
+    *,
+    sphere_centre_mm: ArrayLike,
+    sphere_radius_mm: float,
     camera_pose: RigidTransform | None = None,
 ) -> HandEyeCalibration:
     """The mount from stripes on a sphere of known centre (cell/readings frame, mm) and radius
@@ -298,11 +335,15 @@ def calibrate_hand_eye(
         n_pos += 1
         ps.append(p)
         qs.append(np.broadcast_to(s.readings_mm, p.shape))
-        rz.append(np.broadcast_to(
-            Rotation.from_euler("z", s.r_deg, degrees=True).as_matrix(), (p.shape[0], 3, 3)))
+        rz.append(
+            np.broadcast_to(
+                Rotation.from_euler("z", s.r_deg, degrees=True).as_matrix(), (p.shape[0], 3, 3)
+            )
+        )
     if n_pos < 3:
-        raise CalibrationError(f"hand-eye: {n_pos} usable sphere position(s) (need 3); "
-                               f"rejected {counts}")
+        raise CalibrationError(
+            f"hand-eye: {n_pos} usable sphere position(s) (need 3); rejected {counts}"
+        )
     p_all, q_all, r_all = np.vstack(ps), np.vstack(qs), np.concatenate(rz)
 
     def resid(x: FloatArray, p: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
@@ -314,8 +355,13 @@ def calibrate_hand_eye(
     keep = np.ones(p_all.shape[0], dtype=bool)
     x = np.zeros(6)
     for _ in range(3):
-        sol = least_squares(resid, x, args=(p_all[keep], q_all[keep], r_all[keep]),
-                            method="lm", x_scale=np.array([1e-2] * 3 + [1.0] * 3))
+        sol = least_squares(
+            resid,
+            x,
+            args=(p_all[keep], q_all[keep], r_all[keep]),
+            method="lm",
+            x_scale=np.array([1e-2] * 3 + [1.0] * 3),
+        )
         x = sol.x
         r = resid(x, p_all, q_all, r_all)
         mad = float(np.median(np.abs(r[keep])))
@@ -330,14 +376,23 @@ def calibrate_hand_eye(
     try:
         cov = var * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError as exc:
-        raise CalibrationError("hand-eye: the sphere positions do not determine the mount; "
-                               "vary the stripe's position on the sphere") from exc
+        raise CalibrationError(
+            "hand-eye: the sphere positions do not determine the mount; "
+            "vary the stripe's position on the sphere"
+        ) from exc
     if np.count_nonzero(~keep):
         counts["outlier_points"] = int(np.count_nonzero(~keep))
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     mount = RigidTransform(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
-    return HandEyeCalibration(mount, float(np.sqrt(np.mean(r ** 2))), np.degrees(std[:3]),
-                              std[3:], int(np.count_nonzero(keep)), n_pos, counts)
+    return HandEyeCalibration(
+        mount,
+        float(np.sqrt(np.mean(r**2))),
+        np.degrees(std[:3]),
+        std[3:],
+        int(np.count_nonzero(keep)),
+        n_pos,
+        counts,
+    )
 
 
 # ------------------------------------------------------------------------------ the result
@@ -356,36 +411,50 @@ class SensorCalibration:
 
     def model(self) -> SensorModel:
         """The :class:`SensorModel` for triangulation."""
-        return SensorModel(self.intrinsics.intrinsics, self.laser.plane,
-                           design_camera_pose(self.standoff_mm, self.baseline_mm),
-                           self.hand_eye.mount)
+        return SensorModel(
+            self.intrinsics.intrinsics,
+            self.laser.plane,
+            design_camera_pose(self.standoff_mm, self.baseline_mm),
+            self.hand_eye.mount,
+        )
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON ``"sensor"`` section (mm, deg, px)."""
         ic, lc, he = self.intrinsics, self.laser, self.hand_eye
         return {
-            "format": SENSOR_FORMAT, "version": SENSOR_VERSION,
+            "format": SENSOR_FORMAT,
+            "version": SENSOR_VERSION,
             "design": {"standoff_mm": self.standoff_mm, "baseline_mm": self.baseline_mm},
             "camera": {
-                "width": ic.intrinsics.width, "height": ic.intrinsics.height,
+                "width": ic.intrinsics.width,
+                "height": ic.intrinsics.height,
                 "camera_matrix": ic.intrinsics.camera_matrix.tolist(),
                 "dist_coeffs": ic.intrinsics.dist_coeffs.tolist(),
-                "rms_px": ic.rms_px, "std_camera_px": ic.std_camera_px.tolist(),
-                "std_dist": ic.std_dist.tolist(), "per_view_rms_px": ic.per_view_rms_px.tolist(),
-                "n_views": ic.n_views, "rejected_views": list(ic.rejected_views),
+                "rms_px": ic.rms_px,
+                "std_camera_px": ic.std_camera_px.tolist(),
+                "std_dist": ic.std_dist.tolist(),
+                "per_view_rms_px": ic.per_view_rms_px.tolist(),
+                "n_views": ic.n_views,
+                "rejected_views": list(ic.rejected_views),
             },
             "laser_plane": {
-                "normal": lc.plane.normal.tolist(), "distance_mm": lc.plane.distance_mm,
-                "rms_mm": lc.rms_mm, "normal_std_deg": lc.normal_std_deg.tolist(),
-                "distance_std_mm": lc.distance_std_mm, "n_points": lc.n_points,
-                "n_poses": lc.n_poses, "rejected": dict(lc.rejected),
+                "normal": lc.plane.normal.tolist(),
+                "distance_mm": lc.plane.distance_mm,
+                "rms_mm": lc.rms_mm,
+                "normal_std_deg": lc.normal_std_deg.tolist(),
+                "distance_std_mm": lc.distance_std_mm,
+                "n_points": lc.n_points,
+                "n_poses": lc.n_poses,
+                "rejected": dict(lc.rejected),
             },
             "mount": {
                 "rotvec_deg": np.degrees(he.mount.as_rotvec()).tolist(),
-                "translation_mm": he.mount.translation_mm.tolist(), "rms_mm": he.rms_mm,
+                "translation_mm": he.mount.translation_mm.tolist(),
+                "rms_mm": he.rms_mm,
                 "rotation_std_deg": he.rotation_std_deg.tolist(),
                 "translation_std_mm": he.translation_std_mm.tolist(),
-                "n_points": he.n_points, "n_positions": he.n_positions,
+                "n_points": he.n_points,
+                "n_positions": he.n_positions,
                 "rejected": dict(he.rejected),
             },
         }
@@ -398,24 +467,46 @@ class SensorCalibration:
             if doc.get("format") != SENSOR_FORMAT or doc.get("version") != SENSOR_VERSION:
                 raise CalibrationFileError(
                     f"sensor section: expected format {SENSOR_FORMAT!r} version "
-                    f"{SENSOR_VERSION}, got {doc.get('format')!r} {doc.get('version')!r}")
+                    f"{SENSOR_VERSION}, got {doc.get('format')!r} {doc.get('version')!r}"
+                )
             c, lp, m = doc["camera"], doc["laser_plane"], doc["mount"]
-            intr = CameraIntrinsics(np.array(c["camera_matrix"], dtype=float),
-                                    np.array(c["dist_coeffs"], dtype=float),
-                                    int(c["width"]), int(c["height"]))
-            ic = IntrinsicsCalibration(intr, float(c["rms_px"]), np.array(c["std_camera_px"]),
-                                       np.array(c["std_dist"]), np.array(c["per_view_rms_px"]),
-                                       int(c["n_views"]), tuple(c["rejected_views"]))
-            lc = LaserPlaneCalibration(LaserPlane(np.array(lp["normal"], dtype=float),
-                                                  float(lp["distance_mm"])),
-                                       float(lp["rms_mm"]), np.array(lp["normal_std_deg"]),
-                                       float(lp["distance_std_mm"]), int(lp["n_points"]),
-                                       int(lp["n_poses"]), dict(lp["rejected"]))
-            mount = RigidTransform.from_rotvec(np.radians(np.array(m["rotvec_deg"], float)),
-                                               np.array(m["translation_mm"], dtype=float))
-            he = HandEyeCalibration(mount, float(m["rms_mm"]), np.array(m["rotation_std_deg"]),
-                                    np.array(m["translation_std_mm"]), int(m["n_points"]),
-                                    int(m["n_positions"]), dict(m["rejected"]))
+            intr = CameraIntrinsics(
+                np.array(c["camera_matrix"], dtype=float),
+                np.array(c["dist_coeffs"], dtype=float),
+                int(c["width"]),
+                int(c["height"]),
+            )
+            ic = IntrinsicsCalibration(
+                intr,
+                float(c["rms_px"]),
+                np.array(c["std_camera_px"]),
+                np.array(c["std_dist"]),
+                np.array(c["per_view_rms_px"]),
+                int(c["n_views"]),
+                tuple(c["rejected_views"]),
+            )
+            lc = LaserPlaneCalibration(
+                LaserPlane(np.array(lp["normal"], dtype=float), float(lp["distance_mm"])),
+                float(lp["rms_mm"]),
+                np.array(lp["normal_std_deg"]),
+                float(lp["distance_std_mm"]),
+                int(lp["n_points"]),
+                int(lp["n_poses"]),
+                dict(lp["rejected"]),
+            )
+            mount = RigidTransform.from_rotvec(
+                np.radians(np.array(m["rotvec_deg"], float)),
+                np.array(m["translation_mm"], dtype=float),
+            )
+            he = HandEyeCalibration(
+                mount,
+                float(m["rms_mm"]),
+                np.array(m["rotation_std_deg"]),
+                np.array(m["translation_std_mm"]),
+                int(m["n_points"]),
+                int(m["n_positions"]),
+                dict(m["rejected"]),
+            )
             d = doc["design"]
             return cls(ic, lc, he, float(d["standoff_mm"]), float(d["baseline_mm"]))
         except CalibrationFileError:

@@ -60,11 +60,15 @@ class CameraIntrinsics:
         k = np.asarray(self.camera_matrix, dtype=np.float64)
         d = np.asarray(self.dist_coeffs, dtype=np.float64).ravel()
         if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise CalibrationError(f"camera_matrix must be a finite 3x3 matrix with positive "
-                                   f"focal lengths, got {k.tolist()}")
+            raise CalibrationError(
+                f"camera_matrix must be a finite 3x3 matrix with positive "
+                f"focal lengths, got {k.tolist()}"
+            )
         if d.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
-            raise CalibrationError(f"dist_coeffs must hold 4, 5, 8, 12 or 14 finite OpenCV "
-                                   f"coefficients, got {d.tolist()}")
+            raise CalibrationError(
+                f"dist_coeffs must hold 4, 5, 8, 12 or 14 finite OpenCV "
+                f"coefficients, got {d.tolist()}"
+            )
         if self.width < 1 or self.height < 1:
             raise CalibrationError(f"image size must be positive, got {self.width}x{self.height}")
         object.__setattr__(self, "camera_matrix", k)
@@ -82,8 +86,9 @@ class CameraIntrinsics:
             # Iterative undistortion to convergence: the default 5 iterations leave ~1e-3 px
             # at the corners for k1 ~ -0.1.
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-            und = cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs, None, None,
-                                      None, crit)
+            und = cv2.undistortPoints(
+                pts, self.camera_matrix, self.dist_coeffs, None, None, None, crit
+            )
             out[ok] = und.reshape(-1, 2)
         return out
 
@@ -95,8 +100,7 @@ class CameraIntrinsics:
     def project(self, points_camera_mm: ArrayLike) -> FloatArray:
         """Pixels (N, 2) of camera-frame points (N, 3), with distortion."""
         p = np.ascontiguousarray(np.asarray(points_camera_mm, dtype=np.float64).reshape(-1, 1, 3))
-        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.camera_matrix,
-                                  self.dist_coeffs)
+        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.camera_matrix, self.dist_coeffs)
         return np.asarray(uv, dtype=np.float64).reshape(-1, 2)
 
 
@@ -113,8 +117,10 @@ class LaserPlane:
         n = np.asarray(self.normal, dtype=np.float64).ravel()
         norm = float(np.linalg.norm(n)) if n.shape == (3,) else 0.0
         if not np.isfinite(norm) or norm < 1e-12 or not np.isfinite(self.distance_mm):
-            raise CalibrationError(f"laser plane needs a finite non-zero normal and a finite "
-                                   f"distance, got {self.normal!r}, {self.distance_mm!r}")
+            raise CalibrationError(
+                f"laser plane needs a finite non-zero normal and a finite "
+                f"distance, got {self.normal!r}, {self.distance_mm!r}"
+            )
         d = float(self.distance_mm) / norm
         n = n / norm
         if d < 0:
@@ -142,32 +148,36 @@ def intersect_rays_plane(rays: ArrayLike, plane: LaserPlane) -> FloatArray:
     return r * t[:, None]
 
 
-def stripe_pixels(position_px: ArrayLike, *, rows: bool = False,
-                  index: ArrayLike | None = None) -> FloatArray:
+def stripe_pixels(
+    position_px: ArrayLike, *, rows: bool = False, index: ArrayLike | None = None
+) -> FloatArray:
     """Pixel coordinates (N, 2) = (u, v) of a stripe's per-column (or per-row) centres.
 
     ``position_px`` (N,) is the extractor's subpixel position: a row for column ``index[i]``
     (or, with ``rows=True``, a column for row ``index[i]``); ``index`` defaults to ``0..N-1``
     (a full-frame result; pass ``StripeResult.index`` for an ROI). NaN positions give NaN."""
     pos = np.asarray(position_px, dtype=np.float64).ravel()
-    idx = (np.arange(pos.size, dtype=np.float64) if index is None
-           else np.asarray(index, dtype=np.float64).ravel())
+    idx = (
+        np.arange(pos.size, dtype=np.float64)
+        if index is None
+        else np.asarray(index, dtype=np.float64).ravel()
+    )
     if idx.shape != pos.shape:
         raise GeometryError(f"index has {idx.size} entries for {pos.size} stripe positions")
     idx = np.where(np.isfinite(pos), idx, np.nan)
     return np.column_stack([pos, idx] if rows else [idx, pos])
 
 
-def design_camera_pose(standoff_mm: float = 200.0, baseline_mm: float = 100.0
-                       ) -> RigidTransform:
+def design_camera_pose(standoff_mm: float = 200.0, baseline_mm: float = 100.0) -> RigidTransform:
     """The head's design camera pose, sensor -> camera (``p_cam = R p_s + t``, mm).
 
     The camera centre is at ``(0, -baseline, standoff)`` in the sensor frame, its optical axis
     through the sensor origin, its x axis along ``x_s`` (so the stripe runs along image rows).
     """
     if not (standoff_mm > 0 and baseline_mm > 0):
-        raise GeometryError(f"standoff and baseline must be > 0 mm, got {standoff_mm}, "
-                            f"{baseline_mm}")
+        raise GeometryError(
+            f"standoff and baseline must be > 0 mm, got {standoff_mm}, {baseline_mm}"
+        )
     centre = np.array([0.0, -baseline_mm, standoff_mm])
     z_c = -centre / np.linalg.norm(centre)
     x_c = np.array([1.0, 0.0, 0.0]) - z_c[0] * z_c
@@ -201,37 +211,49 @@ class SensorModel:
 
     def camera_to_sensor(self, points_camera_mm: ArrayLike) -> FloatArray:
         """Camera-frame points (N, 3) -> sensor frame (N, 3), mm."""
-        return _apply(self.camera_pose.inverse(),
-                      np.asarray(points_camera_mm, dtype=np.float64).reshape(-1, 3))
+        return _apply(
+            self.camera_pose.inverse(),
+            np.asarray(points_camera_mm, dtype=np.float64).reshape(-1, 3),
+        )
 
     def pixels_to_sensor(self, uv_px: ArrayLike) -> FloatArray:
         """Sensor-frame points (N, 3) mm of stripe pixels (N, 2)."""
         return self.camera_to_sensor(self.pixels_to_camera(uv_px))
 
-    def stripe_to_sensor(self, position_px: ArrayLike, *, rows: bool = False,
-                         index: ArrayLike | None = None) -> FloatArray:
+    def stripe_to_sensor(
+        self, position_px: ArrayLike, *, rows: bool = False, index: ArrayLike | None = None
+    ) -> FloatArray:
         """Sensor-frame points (N, 3) mm of an extracted stripe (NaN rows where invalid);
         ``rows``/``index`` as in :func:`stripe_pixels`."""
         return self.pixels_to_sensor(stripe_pixels(position_px, rows=rows, index=index))
 
-    def sensor_to_cell(self, points_sensor_mm: ArrayLike, readings_mm: ArrayLike,
-                       r_deg: float = 0.0) -> FloatArray:
+    def sensor_to_cell(
+        self, points_sensor_mm: ArrayLike, readings_mm: ArrayLike, r_deg: float = 0.0
+    ) -> FloatArray:
         """Sensor-frame points (N, 3) -> cell (readings) frame at axis readings
         ``(x, y, z)`` mm and R angle ``r_deg``: ``q + R_z(r) (R_m p_s + t_m)``."""
         q = np.asarray(readings_mm, dtype=np.float64).reshape(3)
-        p_carriage = _apply(self.mount, np.asarray(points_sensor_mm, dtype=np.float64)
-                            .reshape(-1, 3))
+        p_carriage = _apply(
+            self.mount, np.asarray(points_sensor_mm, dtype=np.float64).reshape(-1, 3)
+        )
         rz = Rotation.from_euler("z", float(r_deg), degrees=True).as_matrix()
         out: FloatArray = p_carriage @ rz.T + q
         return out
 
-    def stripe_to_cell(self, position_px: ArrayLike, readings_mm: ArrayLike,
-                       r_deg: float = 0.0, *, rows: bool = False,
-                       index: ArrayLike | None = None) -> FloatArray:
+    def stripe_to_cell(
+        self,
+        position_px: ArrayLike,
+        readings_mm: ArrayLike,
+        r_deg: float = 0.0,
+        *,
+        rows: bool = False,
+        index: ArrayLike | None = None,
+    ) -> FloatArray:
         """Cell (readings) frame points (N, 3) mm of an extracted stripe at a gantry pose
         (axis readings ``(x, y, z)`` mm, R angle ``r_deg``)."""
-        return self.sensor_to_cell(self.stripe_to_sensor(position_px, rows=rows, index=index),
-                                   readings_mm, r_deg)
+        return self.sensor_to_cell(
+            self.stripe_to_sensor(position_px, rows=rows, index=index), readings_mm, r_deg
+        )
 
     def camera_to_carriage(self) -> RigidTransform:
         """The composite camera -> carriage transform (what the hand-eye really fixes)."""

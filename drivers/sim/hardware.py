@@ -47,7 +47,6 @@ import contextlib
 import dataclasses
 import math
 import threading
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
@@ -64,8 +63,7 @@ from drivers.sim.camera import RenderSettings, SensorTruth, SimCamera
 from drivers.sim.faults import FaultInjector
 from drivers.sim.gantry_truth import FloatArray
 from drivers.sim.laser_head import MEASURING_RANGE_MM, SimLaserHead
-from drivers.sim.motion import SimClock
-from drivers.sim.plc import SimMotionController, SimPlc
+from drivers.sim.plc import SimPlc
 from drivers.sim.scara import SimScara
 from drivers.sim.world import (
     FLANGE_IDS,
@@ -485,10 +483,10 @@ class SimHardware:
 
     def set_time_scale(self, time_scale: float) -> None:
         """Make motion run ``time_scale`` times faster than real time from now on. Positions
-        stay continuous: each controller gets a clock that continues its simulated time."""
+        stay continuous: each controller's clock continues its simulated time."""
         _check_time_scale(time_scale)
         for ctl in (self.plc, self.scara):
-            _rescale_clock(ctl, float(time_scale))
+            ctl.set_time_scale(float(time_scale))
         self._time_scale = float(time_scale)
 
     # -- loads ---------------------------------------------------------------------------
@@ -665,13 +663,3 @@ def _check_time_scale(time_scale: float) -> None:
         raise SimHardwareArgumentError(
             f"time_scale must be a finite number > 0, got {time_scale!r}"
         )
-
-
-def _rescale_clock(ctl: SimMotionController, time_scale: float) -> None:
-    # SimClock maps wall time w to simulated time (w - origin) * scale. A new clock whose origin
-    # is chosen so that it shows the old clock's simulated time at this instant keeps every
-    # motion plan (planned in simulated time) continuous; only the speed of time changes.
-    wall_now = time.monotonic()
-    sim_now = ctl.clock.sim_from_wall(wall_now)
-    origin = wall_now - sim_now / time_scale
-    ctl.clock = SimClock(time_scale, wall=lambda: origin)

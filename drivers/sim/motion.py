@@ -39,6 +39,12 @@ class AxisLimits:
             raise ValueError(f"a_max must be a positive finite number, got {self.a_max!r}")
 
 
+def _checked_scale(time_scale: float) -> float:
+    if not (math.isfinite(time_scale) and time_scale > 0):
+        raise ValueError(f"time_scale must be a positive finite number, got {time_scale!r}")
+    return float(time_scale)
+
+
 class SimClock:
     """Simulated time: ``time_scale`` simulated seconds pass per wall-clock second.
 
@@ -49,15 +55,23 @@ class SimClock:
     def __init__(
         self, time_scale: float = 1.0, *, wall: Callable[[], float] = time.monotonic
     ) -> None:
-        if not (math.isfinite(time_scale) and time_scale > 0):
-            raise ValueError(f"time_scale must be a positive finite number, got {time_scale!r}")
-        self.time_scale = float(time_scale)
+        self.time_scale = _checked_scale(time_scale)
         self._wall = wall
         self._origin = wall()
 
     def now(self) -> float:
         """Simulated seconds since the clock was created."""
-        return (self._wall() - self._origin) * self.time_scale
+        return self.sim_from_wall(self._wall())
+
+    def set_time_scale(self, time_scale: float, wall_s: float | None = None) -> None:
+        """Run ``time_scale`` simulated seconds per wall second from wall instant ``wall_s``
+        (None: now) on. Simulated time is continuous there (only its rate changes), so motion
+        planned in simulated time continues without a jump."""
+        scale = _checked_scale(time_scale)
+        at = self._wall() if wall_s is None else wall_s
+        # (w - origin) * scale must still show the simulated time of instant ``at``.
+        self._origin = at - self.sim_from_wall(at) / scale
+        self.time_scale = scale
 
     def sim_from_wall(self, wall_s: float) -> float:
         """The simulated time at wall-clock instant ``wall_s``."""

@@ -1,6 +1,7 @@
 """The simulated SCARA controller: a real pymodbus Modbus TCP server with its own port, unit id
 (2) and register map (``docs/plc-register-map.md``, "SCARA"), driven by the same controller
-state machine as the simulated gantry PLC (:class:`drivers.sim.plc.SimMotionController`).
+state machine as the simulated gantry PLC
+(:class:`drivers.sim.modbus_server.SimMotionController`).
 
 Four joints: J1, J2, J4 in degrees, J3 (quill) in mm. The named poses are the sim's taught
 points (:data:`DEFAULT_POSES`; the real cell's are taught on site). HOME homes J3 first, then
@@ -27,8 +28,8 @@ from drivers.scara import (
     encode_scara_status,
 )
 from drivers.sim.faults import FaultInjector
+from drivers.sim.modbus_server import FloatArray, SimMotionController
 from drivers.sim.motion import AxisLimits
-from drivers.sim.plc import FloatArray, SimMotionController
 
 DEFAULT_POSES: dict[str, tuple[float, float, float, float]] = {
     "HOME": (0.0, 0.0, 0.0, 0.0),

@@ -45,8 +45,10 @@ class Chessboard:
         order ``cv2.findChessboardCorners`` reports for an unrotated view."""
         nx, ny = self.inner
         gx, gy = np.meshgrid(np.arange(nx), np.arange(ny))
-        out: FloatArray = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)]).astype(
-            np.float64) * self.square_mm
+        out: FloatArray = (
+            np.column_stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)]).astype(np.float64)
+            * self.square_mm
+        )
         return out
 
     @property
@@ -68,13 +70,15 @@ class BoardPose:
         return n, float(n @ self.translation_mm)
 
 
-def _noise(img: NDArray[np.float32], settings: RenderSettings, rng: np.random.Generator,
-           bit_depth: int) -> Image:
+def _noise(
+    img: NDArray[np.float32], settings: RenderSettings, rng: np.random.Generator, bit_depth: int
+) -> Image:
     scale = 257.0 if bit_depth == 16 else 1.0
     full = 65535.0 if bit_depth == 16 else 255.0
     img = img * np.float32(scale)
-    var = np.maximum(img, 0.0) * np.float32(settings.conversion_gain_dn_per_e * scale) \
-        + np.float32((settings.read_noise_dn * scale) ** 2)
+    var = np.maximum(img, 0.0) * np.float32(settings.conversion_gain_dn_per_e * scale) + np.float32(
+        (settings.read_noise_dn * scale) ** 2
+    )
     img = img + np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
     np.clip(img, 0.0, full, out=img)
     if bit_depth == 16:
@@ -83,9 +87,17 @@ def _noise(img: NDArray[np.float32], settings: RenderSettings, rng: np.random.Ge
 
 
 def render_chessboard(
-    sensor: SensorTruth, board: Chessboard, pose: BoardPose, rng: np.random.Generator, *,
-    width: int = 1280, height: int = 1024, dark_dn: float = 30.0, light_dn: float = 200.0,
-    bit_depth: int = 8, settings: RenderSettings | None = None,
+    sensor: SensorTruth,
+    board: Chessboard,
+    pose: BoardPose,
+    rng: np.random.Generator,
+    *,
+    width: int = 1280,
+    height: int = 1024,
+    dark_dn: float = 30.0,
+    light_dn: float = 200.0,
+    bit_depth: int = 8,
+    settings: RenderSettings | None = None,
 ) -> Image:
     """A frame of ``board`` at ``pose`` through the true optics of ``sensor`` (laser off).
 
@@ -140,17 +152,24 @@ def _undistorted_grid(sensor: SensorTruth, width: int, height: int) -> FloatArra
     uu, vv = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     pix = np.column_stack([uu.ravel(), vv.ravel()]).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    xy: FloatArray = np.asarray(cv2.undistortPoints(
-        pix, sensor.camera_matrix, sensor.dist_coeffs, None, None, None, crit),
-        dtype=np.float64).reshape(height, width, 2)
+    xy: FloatArray = np.asarray(
+        cv2.undistortPoints(pix, sensor.camera_matrix, sensor.dist_coeffs, None, None, None, crit),
+        dtype=np.float64,
+    ).reshape(height, width, 2)
     if len(_GRID_CACHE) > 8:
         _GRID_CACHE.clear()
     _GRID_CACHE[key] = (sensor, xy)
     return xy
 
 
-def _inside_box(bx: FloatArray, by: FloatArray, fx: FloatArray, fy: FloatArray,
-                xr: tuple[float, float], yr: tuple[float, float]) -> FloatArray:
+def _inside_box(
+    bx: FloatArray,
+    by: FloatArray,
+    fx: FloatArray,
+    fy: FloatArray,
+    xr: tuple[float, float],
+    yr: tuple[float, float],
+) -> FloatArray:
     """Box-filtered indicator (0..1) of the rectangle xr x yr (board squares)."""
     dx = np.minimum(bx - xr[0], xr[1] - bx) / np.maximum(fx, 1e-6)
     dy = np.minimum(by - yr[0], yr[1] - by) / np.maximum(fy, 1e-6)
@@ -167,16 +186,27 @@ def laser_plane_camera(sensor: SensorTruth) -> tuple[FloatArray, float]:
 
 
 def _draw_stripe(
-    sensor: SensorTruth, pts_cam: FloatArray, width: int, height: int,
-    rng: np.random.Generator, settings: RenderSettings, bit_depth: int, noise: bool,
+    sensor: SensorTruth,
+    pts_cam: FloatArray,
+    width: int,
+    height: int,
+    rng: np.random.Generator,
+    settings: RenderSettings,
+    bit_depth: int,
+    noise: bool,
 ) -> tuple[Image, FloatArray]:
     """Draw the stripe through camera-frame points ``pts_cam`` (M, 3), ordered along the
     stripe; returns the image and the true centre row per column (NaN: none)."""
     st = settings
     centre = np.full(width, np.nan)
     if pts_cam.shape[0] >= 2:
-        uv = cv2.projectPoints(np.ascontiguousarray(pts_cam.reshape(-1, 1, 3)), np.zeros(3),
-                               np.zeros(3), sensor.camera_matrix, sensor.dist_coeffs)[0]
+        uv = cv2.projectPoints(
+            np.ascontiguousarray(pts_cam.reshape(-1, 1, 3)),
+            np.zeros(3),
+            np.zeros(3),
+            sensor.camera_matrix,
+            sensor.dist_coeffs,
+        )[0]
         uv = uv.reshape(-1, 2)
         if uv[-1, 0] < uv[0, 0]:
             uv = uv[::-1]
@@ -188,12 +218,15 @@ def _draw_stripe(
             centre = np.where(inside & (v > 6) & (v < height - 7), v, np.nan)
     has = np.isfinite(centre)
     cols_f = np.arange(width, dtype=np.float32)
-    img = np.broadcast_to((st.background_dn * (1.0 + st.background_gradient * cols_f / width))
-                          .astype(np.float32), (height, width)).copy()
+    img = np.broadcast_to(
+        (st.background_dn * (1.0 + st.background_gradient * cols_f / width)).astype(np.float32),
+        (height, width),
+    ).copy()
     speck = np.ones(width)
     if noise:
-        speck += np.convolve(st.speckle * rng.standard_normal(width), np.ones(5) / np.sqrt(5.0),
-                             mode="same")
+        speck += np.convolve(
+            st.speckle * rng.standard_normal(width), np.ones(5) / np.sqrt(5.0), mode="same"
+        )
     amp = np.where(has, st.amplitude_dn * np.clip(speck, 0.2, None), 0.0)
     idx = np.flatnonzero(has)
     if idx.size:
@@ -211,9 +244,16 @@ def _draw_stripe(
 
 
 def render_plate_stripe(
-    sensor: SensorTruth, pose: BoardPose, rng: np.random.Generator, *,
-    half_size_mm: float = 60.0, width: int = 1280, height: int = 1024, bit_depth: int = 8,
-    settings: RenderSettings | None = None, noise: bool = True,
+    sensor: SensorTruth,
+    pose: BoardPose,
+    rng: np.random.Generator,
+    *,
+    half_size_mm: float = 60.0,
+    width: int = 1280,
+    height: int = 1024,
+    bit_depth: int = 8,
+    settings: RenderSettings | None = None,
+    noise: bool = True,
 ) -> tuple[Image, FloatArray, FloatArray]:
     """The laser stripe on the flat plate of ``pose`` (ambient light off).
 
@@ -236,8 +276,13 @@ def render_plate_stripe(
     # true 3-D point per column: the line point projecting to the column's centre
     truth = np.full((width, 3), np.nan)
     if np.any(np.isfinite(centre)):
-        proj = cv2.projectPoints(np.ascontiguousarray(pts.reshape(-1, 1, 3)), np.zeros(3),
-                                 np.zeros(3), sensor.camera_matrix, sensor.dist_coeffs)[0]
+        proj = cv2.projectPoints(
+            np.ascontiguousarray(pts.reshape(-1, 1, 3)),
+            np.zeros(3),
+            np.zeros(3),
+            sensor.camera_matrix,
+            sensor.dist_coeffs,
+        )[0]
         u = proj.reshape(-1, 2)[:, 0]
         order = np.argsort(u)
         cols = np.arange(width, dtype=float)
@@ -248,9 +293,16 @@ def render_plate_stripe(
 
 
 def render_sphere_stripe(
-    sensor: SensorTruth, centre_sensor_mm: FloatArray, radius_mm: float,
-    rng: np.random.Generator, *, width: int = 1280, height: int = 1024, bit_depth: int = 8,
-    settings: RenderSettings | None = None, noise: bool = True,
+    sensor: SensorTruth,
+    centre_sensor_mm: FloatArray,
+    radius_mm: float,
+    rng: np.random.Generator,
+    *,
+    width: int = 1280,
+    height: int = 1024,
+    bit_depth: int = 8,
+    settings: RenderSettings | None = None,
+    noise: bool = True,
 ) -> tuple[Image, FloatArray]:
     """The laser stripe on a sphere (centre in the sensor frame, mm): the arc of the sheet's
     circle on the sphere that is both lit by the emitter and seen by the camera. Returns the
@@ -261,7 +313,7 @@ def render_sphere_stripe(
     off = float(n @ (c - sensor.laser_point_mm))
     pts_cam = np.zeros((0, 3))
     if abs(off) < radius_mm:
-        rho = np.sqrt(radius_mm ** 2 - off ** 2)
+        rho = np.sqrt(radius_mm**2 - off**2)
         cc = c - off * n
         e1 = np.cross(n, [0.0, 0.0, 1.0])
         e1 /= np.linalg.norm(e1)
@@ -280,7 +332,7 @@ def render_sphere_stripe(
         ok &= inc > np.cos(np.radians(70.0))
         if np.any(ok):
             idx = np.flatnonzero(ok)
-            pts_cam = sensor.to_camera(p[idx[0]:idx[-1] + 1])
+            pts_cam = sensor.to_camera(p[idx[0] : idx[-1] + 1])
     img, centre = _draw_stripe(sensor, pts_cam, width, height, rng, st, bit_depth, noise)
     return img, centre
 
@@ -291,10 +343,10 @@ def _unit_rows(v: FloatArray) -> FloatArray:
 
 
 def plate_poses(
-    sensor: SensorTruth, board: Chessboard, heights_mm: tuple[float, ...] = (-20.0, -10.0, 0.0,
-                                                                              10.0, 20.0),
-    tilts_deg: tuple[tuple[float, float], ...] = ((0.0, 0.0), (8.0, 0.0), (0.0, 8.0),
-                                                  (-8.0, -5.0)),
+    sensor: SensorTruth,
+    board: Chessboard,
+    heights_mm: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0),
+    tilts_deg: tuple[tuple[float, float], ...] = ((0.0, 0.0), (8.0, 0.0), (0.0, 8.0), (-8.0, -5.0)),
 ) -> list[BoardPose]:
     """Plate poses for the laser-plane calibration: the plate roughly horizontal in the sensor
     frame at each height ``z_s`` (mm) and tilt (about x_s, y_s, deg), the board centred where
@@ -317,7 +369,10 @@ def plate_poses(
 
 
 def chessboard_views(
-    sensor: SensorTruth, board: Chessboard, rng: np.random.Generator, n: int = 15,
+    sensor: SensorTruth,
+    board: Chessboard,
+    rng: np.random.Generator,
+    n: int = 15,
     max_tilt_deg: float = 30.0,
 ) -> list[BoardPose]:
     """Varied board poses for the intrinsics calibration (board -> camera): at the working

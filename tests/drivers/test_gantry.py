@@ -32,16 +32,25 @@ from drivers.errors import (
     ProtocolError,
     SkewFault,
 )
-from drivers.gantry import GANTRY_ALARMS, ModbusGantry, SoftLimits, decode_gantry_status
+from drivers.gantry import (
+    GANTRY_ALARMS,
+    GANTRY_MAP_ID,
+    ModbusGantry,
+    SoftLimits,
+    decode_gantry_status,
+)
 from drivers.modbus import (
     COMMAND_ADDRESS,
     COUNTS_PER_UNIT,
+    MAP_VERSION,
     STATUS_ADDRESS,
     STATUS_COUNT,
     TOGGLE_BIT,
     Command,
     CommandParams,
     CommandResult,
+    LinkConfig,
+    ModbusTiming,
     Reason,
     command_word,
 )
@@ -51,16 +60,16 @@ from drivers.sim.plc import SimPlc
 from drivers.sim.scara import SimScara
 
 SCALE = 40.0
-FAST = {
-    "request_timeout_s": 0.2,
-    "connect_timeout_s": 0.3,
-    "heartbeat_period_s": 0.02,
-    "watchdog_s": 0.3,
-    "backoff_initial_s": 0.02,
-    "backoff_max_s": 0.1,
-    "poll_period_s": 0.002,
-    "ack_timeout_s": 0.3,
-}
+FAST = ModbusTiming(
+    request_timeout_s=0.2,
+    connect_timeout_s=0.3,
+    heartbeat_period_s=0.02,
+    watchdog_s=0.3,
+    backoff_initial_s=0.02,
+    backoff_max_s=0.1,
+    poll_period_s=0.002,
+    ack_timeout_s=0.3,
+)
 TOL = 0.01
 
 
@@ -84,7 +93,7 @@ async def plc(faults: FaultInjector) -> AsyncIterator[SimPlc]:
 
 @pytest.fixture
 async def gantry(plc: SimPlc) -> AsyncIterator[ModbusGantry]:
-    g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
+    g = ModbusGantry(plc.host, plc.port, timing=FAST)
     await g.connect(1.0)
     yield g
     await g.close()
@@ -124,7 +133,7 @@ async def start_long_move(g: ModbusGantry, plc: SimPlc) -> asyncio.Task[object]:
 
 
 async def test_connect_close_repeated(plc: SimPlc) -> None:
-    g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
+    g = ModbusGantry(plc.host, plc.port, timing=FAST)
     assert isinstance(g, Gantry)
     for _ in range(3):
         await g.connect(1.0)
@@ -143,7 +152,7 @@ async def test_connect_refused_is_fast() -> None:
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    g = ModbusGantry("127.0.0.1", port, **FAST)  # type: ignore[arg-type]
+    g = ModbusGantry("127.0.0.1", port, timing=FAST)
     t0 = time.monotonic()
     with pytest.raises(NotConnectedError, match="cannot connect"):
         await g.connect(1.0)
@@ -153,7 +162,7 @@ async def test_connect_refused_is_fast() -> None:
 
 async def test_wrong_device_is_a_protocol_error(faults: FaultInjector) -> None:
     async with SimScara(faults, time_scale=SCALE) as scara:
-        g = ModbusGantry(scara.host, scara.port, device_id=2, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(scara.host, scara.port, device_id=2, timing=FAST)
         with pytest.raises(ProtocolError, match="identity"):
             await g.connect(1.0)
         assert g.link_state is LinkState.DISCONNECTED
@@ -216,7 +225,7 @@ async def test_soft_limit_refusal_sends_nothing(homed: ModbusGantry, plc: SimPlc
 
 async def test_plc_soft_limits_refuse_what_the_driver_allows(faults: FaultInjector) -> None:
     async with sim_plc(faults, soft_limits=SoftLimits(x_mm=(0.0, 1000.0))) as plc:
-        g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(plc.host, plc.port, timing=FAST)
         await g.connect(1.0)
         try:
             await g.home(3.0)
@@ -274,7 +283,7 @@ async def test_status_never_in_position_when_not(homed: ModbusGantry, plc: SimPl
 async def test_plc_in_position_window_too_wide_is_not_trusted(faults: FaultInjector) -> None:
     async with sim_plc(faults, in_position_window_mm=1.0) as plc:
         assert isinstance(plc, SimPlc)
-        g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(plc.host, plc.port, timing=FAST)
         await g.connect(1.0)
         try:
             await g.home(3.0)
@@ -513,7 +522,7 @@ async def test_heartbeat_stop(homed: ModbusGantry, plc: SimPlc, faults: FaultInj
 async def test_skew_beyond_driver_limit(faults: FaultInjector) -> None:
     async with sim_plc(faults) as plc:
         assert isinstance(plc, SimPlc)
-        g = ModbusGantry(plc.host, plc.port, max_skew_mm=0.15, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(plc.host, plc.port, max_skew_mm=0.15, timing=FAST)
         await g.connect(1.0)
         try:
             await g.home(3.0)
@@ -546,7 +555,7 @@ async def test_sim_in_background_thread(faults: FaultInjector) -> None:
     ).run_in_thread() as runner:
         plc = runner.servers[0]
         assert isinstance(plc, SimPlc)
-        g = ModbusGantry(plc.host, plc.port, **FAST)  # type: ignore[arg-type]
+        g = ModbusGantry(plc.host, plc.port, timing=FAST)
         await g.connect(1.0)
         try:
             await g.home(3.0)
@@ -565,6 +574,31 @@ def test_default_timeout_is_the_contract_constant() -> None:
     assert DEFAULT_TIMEOUT_S > 0
     g = ModbusGantry("127.0.0.1", 1)
     assert g.link.config.request_timeout_s < DEFAULT_TIMEOUT_S
+
+
+def test_timing_builds_the_link_config_and_is_validated() -> None:
+    g = ModbusGantry("127.0.0.1", 1502, device_id=3, timing=FAST)
+    assert g.link.config == LinkConfig(
+        host="127.0.0.1",
+        port=1502,
+        device_id=3,
+        name="gantry PLC",
+        request_timeout_s=0.2,
+        connect_timeout_s=0.3,
+        heartbeat_period_s=0.02,
+        peer_watchdog_s=0.3,
+        backoff_initial_s=0.02,
+        backoff_max_s=0.1,
+        identity=(GANTRY_MAP_ID, MAP_VERSION),
+    )
+    assert (g.poll_period_s, g.ack_timeout_s) == (0.002, 0.3)
+    with pytest.raises(ValueError, match=r"ModbusTiming\.request_timeout_s"):
+        ModbusTiming(request_timeout_s=0.0)
+    with pytest.raises(ValueError, match=r"ModbusTiming\.watchdog_s must exceed"):
+        ModbusTiming(heartbeat_period_s=0.5, watchdog_s=0.5)
+    for bad in (0, 101):
+        with pytest.raises(ValueError, match=r"speed_pct must be 1\.\.100"):
+            ModbusGantry("127.0.0.1", 1502, speed_pct=bad)
 
 
 # -- motion profiles (the simulator's physics) -------------------------------------------------

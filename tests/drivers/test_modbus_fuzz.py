@@ -36,6 +36,7 @@ from drivers.modbus import (
     AlarmInfo,
     Command,
     CommandResult,
+    ModbusTiming,
     Reason,
     StatusBit,
     StatusHeader,
@@ -51,7 +52,8 @@ from drivers.scara import (
 )
 
 word = st.integers(0, 0xFFFF)
-dint = st.integers(-(2**30), 2**30)
+# Both X positions within +-2^30 - 1 so that their skew (x2 - x1) still fits a DINT.
+dint = st.integers(-(2**30), 2**30 - 1)
 
 
 @st.composite
@@ -339,10 +341,9 @@ async def test_malformed_replies_on_the_wire(reply: Reply) -> None:
     g = ModbusGantry(
         "127.0.0.1",
         port,
-        request_timeout_s=0.15,
-        connect_timeout_s=0.5,
-        heartbeat_period_s=0.5,
-        watchdog_s=5.0,
+        timing=ModbusTiming(
+            request_timeout_s=0.15, connect_timeout_s=0.5, heartbeat_period_s=0.5, watchdog_s=5.0
+        ),
     )
     try:
         await g.connect(1.0)

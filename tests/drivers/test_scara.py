@@ -21,23 +21,23 @@ from drivers.errors import (
     NotConnectedError,
     ProtocolError,
 )
-from drivers.modbus import Command
-from drivers.scara import POSES, ModbusScara
+from drivers.modbus import MAP_VERSION, Command, ModbusTiming
+from drivers.scara import POSES, SCARA_MAP_ID, ModbusScara
 from drivers.sim.faults import FaultInjector
 from drivers.sim.plc import SimPlc
 from drivers.sim.scara import DEFAULT_POSES, SimScara
 
 SCALE = 40.0
-FAST = {
-    "request_timeout_s": 0.2,
-    "connect_timeout_s": 0.3,
-    "heartbeat_period_s": 0.02,
-    "watchdog_s": 0.3,
-    "backoff_initial_s": 0.02,
-    "backoff_max_s": 0.1,
-    "poll_period_s": 0.002,
-    "ack_timeout_s": 0.3,
-}
+FAST = ModbusTiming(
+    request_timeout_s=0.2,
+    connect_timeout_s=0.3,
+    heartbeat_period_s=0.02,
+    watchdog_s=0.3,
+    backoff_initial_s=0.02,
+    backoff_max_s=0.1,
+    poll_period_s=0.002,
+    ack_timeout_s=0.3,
+)
 TOL = 0.01
 
 
@@ -61,7 +61,7 @@ async def sim(faults: FaultInjector) -> AsyncIterator[SimScara]:
 
 @pytest.fixture
 async def scara(sim: SimScara) -> AsyncIterator[ModbusScara]:
-    r = ModbusScara(sim.host, sim.port, **FAST)  # type: ignore[arg-type]
+    r = ModbusScara(sim.host, sim.port, timing=FAST)
     await r.connect(1.0)
     yield r
     await r.close()
@@ -78,7 +78,7 @@ def close_to(a: tuple[float, ...], b: tuple[float, ...], tol: float = TOL) -> bo
 
 
 async def test_connect_close_repeated(sim: SimScara) -> None:
-    r = ModbusScara(sim.host, sim.port, **FAST)  # type: ignore[arg-type]
+    r = ModbusScara(sim.host, sim.port, timing=FAST)
     assert isinstance(r, Scara)
     for _ in range(3):
         await r.connect(1.0)
@@ -92,11 +92,11 @@ async def test_connect_close_repeated(sim: SimScara) -> None:
 
 
 async def test_own_unit_id_and_map(sim: SimScara, faults: FaultInjector) -> None:
-    wrong_unit = ModbusScara(sim.host, sim.port, device_id=1, **FAST)  # type: ignore[arg-type]
+    wrong_unit = ModbusScara(sim.host, sim.port, device_id=1, timing=FAST)
     with pytest.raises(ProtocolError):
         await wrong_unit.connect(1.0)
     async with SimPlc(faults, time_scale=SCALE) as plc:
-        wrong_map = ModbusScara(plc.host, plc.port, device_id=1, **FAST)  # type: ignore[arg-type]
+        wrong_map = ModbusScara(plc.host, plc.port, device_id=1, timing=FAST)
         with pytest.raises(ProtocolError, match="identity"):
             await wrong_map.connect(1.0)
 
@@ -178,7 +178,7 @@ async def test_estop_stops_the_scara(homed: ModbusScara, faults: FaultInjector) 
 async def test_not_in_position_is_not_reported(faults: FaultInjector) -> None:
     async with sim_scara(faults, in_position_window=1.0) as sim:
         assert isinstance(sim, SimScara)
-        r = ModbusScara(sim.host, sim.port, **FAST)  # type: ignore[arg-type]
+        r = ModbusScara(sim.host, sim.port, timing=FAST)
         await r.connect(1.0)
         try:
             await r.home(3.0)
@@ -188,3 +188,13 @@ async def test_not_in_position_is_not_reported(faults: FaultInjector) -> None:
             assert sim.command_log[-1].code == Command.STOP
         finally:
             await r.close()
+
+
+def test_scara_timing_and_speed_validation() -> None:
+    r = ModbusScara("127.0.0.1", 1502, timing=FAST)
+    assert r.link.config.name == "SCARA" and r.link.config.device_id == 2
+    assert r.link.config.identity == (SCARA_MAP_ID, MAP_VERSION)
+    assert r.link.config.peer_watchdog_s == FAST.watchdog_s
+    assert (r.poll_period_s, r.ack_timeout_s) == (FAST.poll_period_s, FAST.ack_timeout_s)
+    with pytest.raises(ValueError, match=r"speed_pct must be 1\.\.100"):
+        ModbusScara("127.0.0.1", 1502, speed_pct=0)

@@ -26,6 +26,7 @@ from drivers.laser_head import NoFeatureError, SerialLaserHead, SerialLaserSetti
 from drivers.scara import ModbusScara
 from drivers.sim.console import execute
 from drivers.sim.hardware import PROGRAM_POSES_MM, SimHardware, fit_fixture
+from drivers.sim.motion import SimClock
 from drivers.sim.world import MEASURED_IDS, POSE_IDS, Placement, VirtualPart, World
 
 TABLE4 = Path(__file__).resolve().parents[2] / "cellctl" / "data" / "paper" / "table4_raw.csv"
@@ -281,6 +282,23 @@ async def test_time_scale_changes_keep_positions_continuous(
     assert abs(hw.gantry_position().x_mm - 500.0) < 0.005
     with pytest.raises(ValueError, match="time_scale"):
         hw.set_time_scale(0.0)
+
+
+def test_sim_clock_rescale_is_continuous_and_changes_the_rate() -> None:
+    wall = [100.0]
+    clock = SimClock(2.0, wall=lambda: wall[0])
+    wall[0] = 103.0
+    assert clock.now() == pytest.approx(6.0)
+    clock.set_time_scale(10.0)
+    assert clock.now() == pytest.approx(6.0) and clock.time_scale == 10.0
+    wall[0] = 103.5
+    assert clock.now() == pytest.approx(11.0)
+    # at an explicit earlier instant: the simulated time of that instant is kept
+    clock.set_time_scale(1.0, wall_s=103.25)
+    assert clock.sim_from_wall(103.25) == pytest.approx(8.5)
+    assert clock.now() == pytest.approx(8.75)
+    with pytest.raises(ValueError, match="time_scale"):
+        clock.set_time_scale(float("inf"))
 
 
 def test_bad_arguments_are_refused() -> None:

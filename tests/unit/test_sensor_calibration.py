@@ -59,23 +59,33 @@ class Chain:
     hand_eye: HandEyeCalibration
 
 
-def _sphere_scans(sensor: SensorTruth, rng: np.random.Generator,
-                  offsets: Sequence[tuple[float, float, float, float]]) -> list[StripeScan]:
+def _sphere_scans(
+    sensor: SensorTruth,
+    rng: np.random.Generator,
+    offsets: Sequence[tuple[float, float, float, float]],
+) -> list[StripeScan]:
     """Stripes on the reference sphere (cell frame, perfect gantry) at gantry poses that put
     the sensor origin at ``(dx, dy, dz)`` from the sphere top (sensor frame), R in deg."""
     scans = []
     for dx, dy, dz, r_deg in offsets:
         rz = Rotation.from_euler("z", r_deg, degrees=True)
         q = SPHERE_CENTRE - rz.apply([dx, dy, -SPHERE_RADIUS + dz])
-        c_s = (rz * sensor.mount.rotation).inv().apply(
-            SPHERE_CENTRE - q - rz.apply(sensor.mount.translation_mm))
+        c_s = (
+            (rz * sensor.mount.rotation)
+            .inv()
+            .apply(SPHERE_CENTRE - q - rz.apply(sensor.mount.translation_mm))
+        )
         img, _ = render_sphere_stripe(sensor, c_s, SPHERE_RADIUS, rng)
         scans.append(StripeScan.from_stripe(extract_stripe(img), q, r_deg))
     return scans
 
 
-_CAL_OFFSETS = [(dx, dy, 2.0, r) for dx in (-6.0, 0.0, 6.0) for dy in (-7.0, -3.0, 0.0, 3.0, 7.0)
-                for r in (0.0, 90.0)]
+_CAL_OFFSETS = [
+    (dx, dy, 2.0, r)
+    for dx in (-6.0, 0.0, 6.0)
+    for dy in (-7.0, -3.0, 0.0, 3.0, 7.0)
+    for r in (0.0, 90.0)
+]
 
 
 @pytest.fixture(scope="module")
@@ -87,15 +97,24 @@ def chain() -> Chain:
     frames = [render_chessboard(sensor, b, v, rng) for v in chessboard_views(sensor, b, rng, 15)]
     ic = calibrate_intrinsics(frames, spec)
     views: list[tuple[np.ndarray, StripeResult]] = []
-    for pose in plate_poses(sensor, b, heights_mm=(-20.0, 0.0, 20.0),
-                            tilts_deg=((0.0, 0.0), (8.0, 0.0), (0.0, 8.0), (-8.0, -5.0))):
+    for pose in plate_poses(
+        sensor,
+        b,
+        heights_mm=(-20.0, 0.0, 20.0),
+        tilts_deg=((0.0, 0.0), (8.0, 0.0), (0.0, 8.0), (-8.0, -5.0)),
+    ):
         board_img = render_chessboard(sensor, b, pose, rng)
         stripe_img, _, _ = render_plate_stripe(sensor, pose, rng)
         views.append((board_img, extract_stripe(stripe_img)))
     lc = calibrate_laser_plane(ic.intrinsics, views, spec)
     scans = _sphere_scans(sensor, rng, _CAL_OFFSETS)
-    he = calibrate_hand_eye(ic.intrinsics, lc.plane, scans, sphere_centre_mm=SPHERE_CENTRE,
-                            sphere_radius_mm=SPHERE_RADIUS)
+    he = calibrate_hand_eye(
+        ic.intrinsics,
+        lc.plane,
+        scans,
+        sphere_centre_mm=SPHERE_CENTRE,
+        sphere_radius_mm=SPHERE_RADIUS,
+    )
     return Chain(sensor, spec, ic, views, lc, scans, he)
 
 
@@ -145,15 +164,24 @@ def test_laser_plane_recovered(chain: Chain) -> None:
 
 def test_hand_eye_recovered(chain: Chain) -> None:
     s = chain.sensor
-    he = calibrate_hand_eye(_true_intrinsics(s), _true_plane(s), chain.sphere_scans,
-                            sphere_centre_mm=SPHERE_CENTRE, sphere_radius_mm=SPHERE_RADIUS)
+    he = calibrate_hand_eye(
+        _true_intrinsics(s),
+        _true_plane(s),
+        chain.sphere_scans,
+        sphere_centre_mm=SPHERE_CENTRE,
+        sphere_radius_mm=SPHERE_RADIUS,
+    )
     truth = _true_mount_design(s)
     rot_err = np.degrees(Rotation.from_matrix(he.mount.rotation @ truth.rotation.T).as_rotvec())
     t_err = he.mount.translation_mm - truth.translation_mm
-    assert np.all(np.abs(rot_err) <= 4.0 * he.rotation_std_deg + 1e-4), (rot_err,
-                                                                         he.rotation_std_deg)
-    assert np.all(np.abs(t_err) <= 4.0 * he.translation_std_mm + 1e-4), (t_err,
-                                                                        he.translation_std_mm)
+    assert np.all(np.abs(rot_err) <= 4.0 * he.rotation_std_deg + 1e-4), (
+        rot_err,
+        he.rotation_std_deg,
+    )
+    assert np.all(np.abs(t_err) <= 4.0 * he.translation_std_mm + 1e-4), (
+        t_err,
+        he.translation_std_mm,
+    )
     assert he.rms_mm < 0.02 and he.n_positions == len(_CAL_OFFSETS)
 
 
@@ -161,17 +189,17 @@ def test_calibrated_chain_measures_a_sphere_in_the_cell(chain: Chain) -> None:
     cal = SensorCalibration(chain.intrinsics, chain.laser, chain.hand_eye)
     model = cal.model()
     rng = np.random.default_rng(99)
-    fresh = _sphere_scans(chain.sensor, rng, [(4.0, 5.0, -3.0, 45.0), (-5.0, -2.0, 4.0, 0.0),
-                                              (1.0, -6.0, 0.0, 135.0)])
+    fresh = _sphere_scans(
+        chain.sensor, rng, [(4.0, 5.0, -3.0, 45.0), (-5.0, -2.0, 4.0, 0.0), (1.0, -6.0, 0.0, 135.0)]
+    )
     res = []
     for s in fresh:
-        p = model.stripe_to_cell(np.where(s.valid, s.position_px, np.nan), s.readings_mm,
-                                 s.r_deg)
+        p = model.stripe_to_cell(np.where(s.valid, s.position_px, np.nan), s.readings_mm, s.r_deg)
         p = p[np.all(np.isfinite(p), axis=1)]
         assert p.shape[0] > 100
         res.append(np.linalg.norm(p - SPHERE_CENTRE, axis=1) - SPHERE_RADIUS)
     r = np.concatenate(res)
-    assert np.sqrt(np.mean(r ** 2)) < 0.03 and abs(float(np.mean(r))) < 0.02
+    assert np.sqrt(np.mean(r**2)) < 0.03 and abs(float(np.mean(r))) < 0.02
 
 
 def test_json_round_trip_through_the_calibration_file(chain: Chain, tmp_path: Path) -> None:
@@ -185,8 +213,9 @@ def test_json_round_trip_through_the_calibration_file(chain: Chain, tmp_path: Pa
     back = sensor_calibration_of(loaded)
     assert back is not None
     uv = np.array([[100.0, 500.0], [640.0, 512.0], [1200.0, 530.0]])
-    np.testing.assert_allclose(back.model().pixels_to_sensor(uv),
-                               cal.model().pixels_to_sensor(uv), atol=1e-9)
+    np.testing.assert_allclose(
+        back.model().pixels_to_sensor(uv), cal.model().pixels_to_sensor(uv), atol=1e-9
+    )
     assert back.laser.rms_mm == cal.laser.rms_mm
     # a tampered sensor section fails the file's checksum
     text = path.read_text().replace('"n_poses": 12', '"n_poses": 13')
@@ -209,6 +238,10 @@ def test_too_little_data_is_a_calibration_error(chain: Chain) -> None:
     with pytest.raises(CalibrationError, match="usable plate pose"):
         calibrate_laser_plane(chain.intrinsics.intrinsics, chain.plate_views[:2], chain.board)
     with pytest.raises(CalibrationError, match="sphere position"):
-        calibrate_hand_eye(chain.intrinsics.intrinsics, chain.laser.plane,
-                           chain.sphere_scans[:2], sphere_centre_mm=SPHERE_CENTRE,
-                           sphere_radius_mm=SPHERE_RADIUS)
+        calibrate_hand_eye(
+            chain.intrinsics.intrinsics,
+            chain.laser.plane,
+            chain.sphere_scans[:2],
+            sphere_centre_mm=SPHERE_CENTRE,
+            sphere_radius_mm=SPHERE_RADIUS,
+        )

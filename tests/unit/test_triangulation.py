@@ -39,8 +39,9 @@ def model_from_truth(sensor: SensorTruth, width: int = 1280, height: int = 1024)
     cam_true = RigidTransform(sensor.camera_rotation.as_matrix(), sensor.camera_translation_mm)
     mount_true = RigidTransform(sensor.mount.rotation.as_matrix(), sensor.mount.translation_mm)
     design = design_camera_pose()
-    return SensorModel(intr, LaserPlane(n, d), design,
-                       mount_true.compose(cam_true.inverse()).compose(design))
+    return SensorModel(
+        intr, LaserPlane(n, d), design, mount_true.compose(cam_true.inverse()).compose(design)
+    )
 
 
 def _sheet_points(sensor: SensorTruth, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -62,7 +63,8 @@ def test_pixels_back_to_sensor_points_exactly(seed: int) -> None:
     # camera -> carriage must agree
     true_carriage = sensor.mount.apply(pts)
     np.testing.assert_allclose(
-        model.sensor_to_cell(model.camera_to_sensor(cam), np.zeros(3)), true_carriage, atol=1e-8)
+        model.sensor_to_cell(model.camera_to_sensor(cam), np.zeros(3)), true_carriage, atol=1e-8
+    )
 
 
 def test_invalid_positions_stay_nan_and_index_maps_columns() -> None:
@@ -96,10 +98,12 @@ def test_bad_models_are_refused() -> None:
 
 def test_design_pose_matches_the_nominal_head() -> None:
     sensor = SensorTruth.nominal()
-    np.testing.assert_allclose(design_camera_pose().rotation,
-                               sensor.camera_rotation.as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(design_camera_pose().translation_mm,
-                               sensor.camera_translation_mm, atol=1e-9)
+    np.testing.assert_allclose(
+        design_camera_pose().rotation, sensor.camera_rotation.as_matrix(), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        design_camera_pose().translation_mm, sensor.camera_translation_mm, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -121,7 +125,7 @@ def test_rendered_flat_plate_triangulates_to_its_truth(seed: int) -> None:
         truth_s = sensor.camera_rotation.inv().apply(truth[ok] - sensor.camera_translation_mm)
         errs.append(carriage[ok] - sensor.mount.apply(truth_s))
     e = np.vstack(errs)
-    rms = np.sqrt(np.mean(np.sum(e ** 2, axis=1)))
+    rms = np.sqrt(np.mean(np.sum(e**2, axis=1)))
     # 0.05 px of stripe noise is ~0.01 mm of height here
     assert rms < 0.02, rms
     assert np.abs(e.mean(axis=0)).max() < 0.005
@@ -137,9 +141,8 @@ def test_stripe_to_cell_matches_the_worlds_points(r_deg: float) -> None:
     q = nominal + np.array([0.0, 14.0, 0.0])  # clear of the hole: a full flange stripe
     res = renderer.render(GantryPosition(q[0], q[0], q[1], q[2], r_deg), load)
     s = extract_stripe(res.image)
-    pts = model_from_truth(sensor).stripe_to_cell(np.where(s.valid, s.position, np.nan), q,
-                                                   r_deg)
+    pts = model_from_truth(sensor).stripe_to_cell(np.where(s.valid, s.position, np.nan), q, r_deg)
     ok = s.valid & np.isfinite(res.points_cell_mm[:, 0])
     assert np.count_nonzero(ok) > 500
     e = pts[ok] - res.points_cell_mm[ok]
-    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 0.02
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.02
