@@ -7,9 +7,11 @@ full-frame coordinates even when a region of interest is given.
 Algorithm (per column; ``rows=True`` transposes the frame first), docs/stripe-extraction.md:
 
 1. Peak sample: the column's strongest sample, found without a strided ``argmax`` (slow on
-   row-major frames): a row-block maximum (``reshape(..).max(axis=1)``, contiguous), then a
-   packed ``value << bits | index`` key maximized over the blocks, then the same inside the
-   chosen block. Both the first (topmost) and last occurrence of the maximum are found.
+   row-major frames): a row-block maximum (``reshape(..).max(axis=1)``, the only full pass),
+   the first block holding the column maximum from contiguous reductions of an equality mask
+   times ranks, then the same inside that block (one gather for all columns). Both the first
+   (topmost) and last occurrence of the maximum are found; the last block is looked up only
+   for the few columns whose maximum occurs in more than one block.
 2. Primary-peak rule: the strongest sample. Equal maxima in one contiguous run (a saturated flat
    top) are one peak, centred on the run. Equal maxima in separate runs (e.g. a saturated
    second reflection) -> the run with the larger background-subtracted integral over
@@ -24,11 +26,15 @@ Algorithm (per column; ``rows=True`` transposes the frame first), docs/stripe-ex
    background-subtracted samples, weights ``v**2``, i.e. inverse variance of ``log v``) over
    ``+-half_window`` rows; clipped (saturated) samples get weight 0, so flat tops do not bias the
    centre. Measured against centre of gravity and the 3-point Gaussian in the docs.
+
+Speed (docs, "Measured speed"): index/offset arrays are cached per frame width and window, the
+per-sample work is float32, and columns whose maximum is unique skip the run machinery.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -103,6 +109,29 @@ def _check_frame(
     return arr
 
 
+@lru_cache(maxsize=64)
+def _flat_offsets(row_offsets: tuple[int, ...], width: int) -> NDArray[np.intp]:
+    """``row_offsets[:, None] * width + column``: flat indices of rows about row 0 (cached).
+
+    Cached per (offsets, width) because building this (n, W) int array per call cost about as
+    much as the gather it feeds; read-only so that a caller cannot corrupt the cache.
+    """
+    base = np.asarray(row_offsets, dtype=np.intp)[:, None] * width + np.arange(width)
+    base.setflags(write=False)
+    return base
+
+
+@lru_cache(maxsize=64)
+def _ranks(n: int) -> tuple[NDArray[np.unsignedinteger], NDArray[np.unsignedinteger]]:
+    """``1..n`` and ``n..1`` as (n, 1) columns, smallest unsigned type holding n (cached)."""
+    idx_t: type[np.unsignedinteger] = np.uint8 if n < 255 else np.uint16 if n < 65535 else np.uint32
+    up: NDArray[np.unsignedinteger] = np.arange(1, n + 1, dtype=idx_t)[:, None]
+    down: NDArray[np.unsignedinteger] = np.ascontiguousarray(up[::-1])
+    up.setflags(write=False)
+    down.setflags(write=False)
+    return up, down
+
+
 def _first_last_max(
     img: NDArray[np.unsignedinteger],
 ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.unsignedinteger]]:
@@ -112,42 +141,61 @@ def _first_last_max(
     """
     H, W = img.shape
     nfull = H // BLOCK_ROWS
+    # The one full pass over the frame (~1.4x a bare frame.max()); everything after it reads
+    # only a few rows per column.
     blocks = img[: nfull * BLOCK_ROWS].reshape(nfull, BLOCK_ROWS, W).max(axis=1)
     if H % BLOCK_ROWS:
         blocks = np.concatenate([blocks, img[nfull * BLOCK_ROWS :].max(axis=0, keepdims=True)])
-    first_block, last_block, colmax = _first_last_index(blocks)
+    # Block level: the first block holding the column maximum, and which columns hold it in
+    # more than one block (rare: a tie with a second reflection or a long flat top). A count is
+    # cheaper than a second index search over all blocks; the last block is then found for the
+    # few tied columns only.
+    colmax = blocks.max(axis=0)
+    eq = (blocks == colmax).view(np.uint8)
+    up, down = _ranks(blocks.shape[0])
+    first_block = blocks.shape[0] - np.multiply(eq, down).max(axis=0).astype(np.intp)
+    other = np.flatnonzero(eq.sum(axis=0, dtype=up.dtype) > 1)
     flat = img.reshape(-1)
-    cols = np.arange(W)
-    offs = np.arange(BLOCK_ROWS)[:, None] * W
+    base = _flat_offsets(tuple(range(BLOCK_ROWS)), W)
     # The last (partial) block is read as the final BLOCK_ROWS rows; the overlap cannot hold an
     # earlier maximum (that block would have won) and the last index is the largest anyway.
     start_f = np.minimum(first_block * BLOCK_ROWS, H - BLOCK_ROWS)
-    first_in, last_in, _ = _first_last_index(flat.take(start_f * W + cols + offs))
+    # One gather of the winning block of every column; the block maximum is the column maximum,
+    # so it is passed on rather than recomputed.
+    first_in, last_in, _ = _first_last_index(flat.take(base + start_f * W), colmax)
     first = start_f + first_in
     last = start_f + last_in
-    other = np.flatnonzero(last_block != first_block)
     if other.size:
-        start_l = np.minimum(last_block[other] * BLOCK_ROWS, H - BLOCK_ROWS)
-        _, last_in_l, _ = _first_last_index(flat.take(start_l * W + other + offs))
+        # Few columns: a strided argmax over the reversed (blocks, n) and (rows, n) gathers.
+        nb = blocks.shape[0]
+        last_block = nb - 1 - eq[::-1, other].argmax(axis=0)
+        start_l = np.minimum(last_block * BLOCK_ROWS, H - BLOCK_ROWS)
+        win_l = flat.take(base[:, other] + start_l * W)
+        last_in_l = BLOCK_ROWS - 1 - (win_l[::-1] == colmax[other]).argmax(axis=0)
         last[other] = start_l + last_in_l
     return first, last, colmax
 
 
 def _first_last_index(
     a: NDArray[np.unsignedinteger],
+    colmax: NDArray[np.unsignedinteger] | None = None,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.unsignedinteger]]:
     """First and last index of the maximum along axis 0, and the maximum.
 
     Contiguous reductions only (``argmax`` along axis 0 is strided and several times slower):
     the maximum, an equality mask, then the largest of ``mask * (n - i)`` and ``mask * (i + 1)``.
+    ``colmax``: the maxima along axis 0 when the caller already has them.
     """
     n = a.shape[0]
-    idx_t = np.uint8 if n < 255 else np.uint16 if n < 65535 else np.uint32
-    colmax = a.max(axis=0)
+    if colmax is None:
+        colmax = a.max(axis=0)
     eq = (a == colmax).view(np.uint8)
-    up = np.arange(1, n + 1, dtype=idx_t)[:, None]
-    first = n - (eq * up[::-1]).max(axis=0).astype(np.intp)
-    last = (eq * up).max(axis=0).astype(np.intp) - 1
+    up, down = _ranks(n)
+    # One scratch array for both products (the mask is 0/1, so n fits the rank type).
+    prod = np.multiply(eq, down)
+    first = n - prod.max(axis=0).astype(np.intp)
+    np.multiply(eq, up, out=prod)
+    last = prod.max(axis=0).astype(np.intp) - 1
     return first, last, colmax
 
 
@@ -191,16 +239,18 @@ def _choose_runs(
     half_window: int,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Start and end row of the primary run of maxima per column (rule in the module doc)."""
-    start = first.copy()
-    end = last.copy()
+    # Adjacent equal maxima (last - first == 1) are one run already: only wider gaps are
+    # examined, and the inputs are returned uncopied when no column needs a change.
     wide = np.flatnonzero(last - first > 1)
     if wide.size == 0:
-        return start, end
+        return first, last
     f, la, v = first[wide], last[wide], colmax[wide]
     top_end = _run_end(img, f, v, wide, +1)
     split = top_end < la
     if not split.any():
-        return start, end
+        return first, last
+    start = first.copy()
+    end = last.copy()
     s_idx = wide[split]
     bottom_start = _run_end(img, la[split], v[split], s_idx, -1)
     top_c = (f[split] + top_end[split]) // 2
@@ -213,71 +263,105 @@ def _choose_runs(
     return start, end
 
 
+@lru_cache(maxsize=64)
+def _fit_constants(
+    half_window: int,
+) -> tuple[tuple[int, ...], NDArray[np.float32], NDArray[np.float32]]:
+    """Row offsets read by the fit, the core offsets as a column and their powers 0..4 (cached).
+
+    Offsets: the two flank samples on each side and the ``+-half_window`` core (not the gap
+    rows). The powers feed the normal-equation sums as one small matrix product.
+    """
+    k = half_window + FLANK_GAP + 2
+    core_idx = np.arange(-half_window, half_window + 1)
+    offsets = (-k, 1 - k, *core_idx.tolist(), k - 1, k)
+    core_off = core_idx.astype(np.float32)
+    powers = core_off[None, :] ** np.arange(5, dtype=np.float32)[:, None]  # (5, n)
+    core_col = np.ascontiguousarray(core_off[:, None])
+    powers.setflags(write=False)
+    core_col.setflags(write=False)
+    return offsets, core_col, powers
+
+
 def _fit(
     img: NDArray[np.unsignedinteger],
     centre: NDArray[np.intp],
-    cols: NDArray[np.intp],
+    cols: NDArray[np.intp] | None,
     half_window: int,
     sat_level: float | None,
+    *,
+    want_flanks: bool = True,
 ) -> tuple[
     NDArray[np.float64],
     NDArray[np.float64],
     NDArray[np.float32],
-    NDArray[np.float32],
+    NDArray[np.float32] | None,
     NDArray[np.bool_],
 ]:
-    """Gaussian log-LS fit in a window about ``centre`` (columns ``cols``).
+    """Gaussian log-LS fit in a window about ``centre`` (columns ``cols``; None: all columns).
 
     ``sat_level``: clip level whose samples get weight 0, or None when no column here clips.
-    Returns (shift from centre (px), fitted sigma (px), background at the centre (DN), flank
-    sample differences (DN, for the noise estimate), fit-usable flag).
+    Returns (shift from centre (px), fitted sigma (px), background at the centre (DN), absolute
+    flank sample differences (DN, shape (2, n), for the noise estimate; None unless
+    ``want_flanks``), fit-usable flag).
     """
     H, W = img.shape
-    inner = FLANK_GAP + 2
-    k = half_window + inner
-    # Read only the fit window and the two flank samples on each side (not the gap rows).
-    core_idx = np.arange(-half_window, half_window + 1)
-    offsets = np.concatenate([[-k, 1 - k], core_idx, [k - 1, k]])
-    # Windows that would leave the frame are read shifted inside and flagged unusable.
-    inside = (centre >= k) & (centre <= H - 1 - k)
-    safe = np.clip(centre, k, H - 1 - k)
-    raw = img.reshape(-1).take(safe * W + cols + (offsets * W)[:, None]).astype(np.float32)
+    k = half_window + FLANK_GAP + 2
+    offsets, core_col, powers = _fit_constants(half_window)
+    base = _flat_offsets(offsets, W)
+    if cols is not None:
+        base = base[:, cols]
+    # Windows that would leave the frame are read shifted inside and flagged unusable
+    # (minimum/maximum: np.clip's result for integers with less call overhead).
+    safe = np.minimum(np.maximum(centre, k), H - 1 - k)
+    inside = safe == centre
+    raw = img.reshape(-1).take(base + safe * W).astype(np.float32)
     # float32 for the per-sample work (the samples have <= 16 significant bits); the 3x3
     # solve below runs in float64.
     left = raw[0] + raw[1]
     right = raw[-1] + raw[-2]
-    core_off = core_idx.astype(np.float32)
     # Background line through the flank means at -(k - 0.5) and +(k - 0.5) rows.
     slope = (right - left) * np.float32(0.5 / (2 * k - 1))
     bg0 = (left + right) * np.float32(0.25)
     core = raw[2:-2]
     v = core - bg0
-    v -= core_off[:, None] * slope
+    v -= core_col * slope
     usable = v > 0.5
     # Samples at or below the background get a negligible weight (<= 0.25 against ~1e4 at the
-    # peak) instead of a branch; clipped samples get weight 0.
-    vpos = np.maximum(v, np.float32(0.5))
+    # peak) instead of a branch; clipped samples get weight 0. In place: v is not needed again.
+    vpos = np.maximum(v, np.float32(0.5), out=v)
     wgt = vpos * vpos
     if sat_level is not None:
         clipped = core >= sat_level
         wgt[clipped] = 0.0
         usable &= ~clipped
-    wy = wgt * np.log(vpos)
-    powers = core_off[None, :] ** np.arange(5, dtype=np.float32)[:, None]  # (5, n)
+    wy = np.log(vpos)
+    wy *= wgt
     s0, s1, s2, s3, s4 = (powers @ wgt).astype(np.float64)  # sums w x^k, k = 0..4
     t0, t1, t2 = (powers[:3] @ wy).astype(np.float64)  # sums w y x^k, k = 0..2
-    # Cramer's rule for the 3x3 normal equations (batched, closed form).
+    # Cramer's rule for the 3x3 normal equations (batched, closed form); q is shared by b, c.
     m1 = s2 * s4 - s3 * s3
     m2 = s1 * s4 - s2 * s3
     m3 = s1 * s3 - s2 * s2
     det = s0 * m1 - s1 * m2 + s2 * m3
+    q = s1 * t2 - t1 * s2
     with np.errstate(divide="ignore", invalid="ignore"):
-        b = (s0 * (t1 * s4 - s3 * t2) - t0 * m2 + s2 * (s1 * t2 - t1 * s2)) / det
-        c = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * m3) / det
+        b = (s0 * (t1 * s4 - s3 * t2) - t0 * m2 + s2 * q) / det
+        c = (s0 * (s2 * t2 - t1 * s3) - s1 * q + t0 * m3) / det
         shift = -b / (2.0 * c)
         sigma = np.sqrt(-0.5 / c)
-    flank_d = np.concatenate([raw[0] - raw[1], raw[-1] - raw[-2]])
-    return shift, sigma, bg0, flank_d, inside & (np.count_nonzero(usable, 0) >= 3)
+    flank_d = None
+    if want_flanks:
+        flank_d = np.empty((2, raw.shape[1]), dtype=np.float32)
+        np.subtract(raw[0], raw[1], out=flank_d[0])
+        np.subtract(raw[-1], raw[-2], out=flank_d[1])
+        np.abs(flank_d, out=flank_d)
+    # Count of usable samples per column: a uint8/uint16 sum over the (short) window axis is a
+    # contiguous reduction, several times faster than count_nonzero along axis 0.
+    n_core = core.shape[0]
+    count_t = np.uint8 if n_core < 255 else np.uint16 if n_core < 65535 else np.uint32
+    n_usable = usable.view(np.uint8).sum(axis=0, dtype=count_t)
+    return shift, sigma, bg0, flank_d, inside & (n_usable >= 3)
 
 
 def extract_stripe(
@@ -327,6 +411,7 @@ def extract_stripe(
 
     first, last, colmax = _first_last_max(img)
     start, end = _choose_runs(img, first, last, colmax, half_window)
+    span = end - start
     centre = (start + end) // 2
     W = img.shape[1]
     saturated = colmax >= sat_level
@@ -334,32 +419,38 @@ def extract_stripe(
     shift, sigma, bg0, flank_d, ok = _fit(
         img,
         centre,
-        np.arange(W),
+        None,
         half_window,
         sat_level if any_sat else None,
     )
+    assert flank_d is not None  # want_flanks defaults to True
     # Flat (saturated) tops need a window reaching half_window rows past the run, so that the
     # fit sees unclipped samples on both sides: refit those columns only.
-    long_run = (
-        np.flatnonzero(saturated | (end - start > 1))
-        if any_sat
-        else np.flatnonzero(end - start > 1)
-    )
+    long_run = np.flatnonzero(saturated | (span > 1)) if any_sat else np.flatnonzero(span > 1)
     if long_run.size:
         hw_long = min(
-            half_window + int((end - start)[long_run].max() + 1) // 2,
+            half_window + int(span[long_run].max() + 1) // 2,
             (img.shape[0] - 1) // 2 - FLANK_GAP - 2,
         )
-        s2, g2, b2, _f2, ok2 = _fit(img, centre[long_run], long_run, hw_long, sat_level)
+        s2, g2, b2, _f2, ok2 = _fit(
+            img, centre[long_run], long_run, hw_long, sat_level, want_flanks=False
+        )
         shift[long_run], sigma[long_run], bg0[long_run], ok[long_run] = s2, g2, b2, ok2
-    contrast = colmax.astype(np.float64) - bg0
+    peak = colmax.astype(np.float64)
+    contrast = peak - bg0
 
-    absd = np.abs(flank_d)
+    absd = flank_d.reshape(-1)
     half = absd.size // 2
     # Median absolute flank difference (upper median for an even count; 2W samples).
     noise = float(_MAD_TO_SIGMA * np.partition(absd, half)[half] / np.sqrt(2.0))
     threshold = max(threshold_sigma * noise, float(min_contrast))
-    reach = np.maximum(half_window, (end - start + 1) / 2 + 1)
+    # Without long runs every span is <= 1, so (span + 1) / 2 + 1 <= 2 and the reach is
+    # half_window itself for half_window >= 2 (the default): skip the array.
+    reach: float | NDArray[np.float64] = (
+        np.maximum(half_window, (span + 1) / 2 + 1)
+        if long_run.size or half_window < 2
+        else float(half_window)
+    )
     valid = (
         ok
         & (contrast > threshold)
@@ -367,12 +458,15 @@ def extract_stripe(
         & np.isfinite(sigma)
         & (np.abs(shift) <= reach)
     )
-    position = np.where(valid, centre + shift + origin, np.nan)
+    position = centre + shift
+    if origin:
+        position += origin
+    position = np.where(valid, position, np.nan)
     width = np.where(valid, _FWHM_PER_SIGMA * sigma, np.nan)
     return StripeResult(
-        index=np.arange(W) + first_index,
+        index=np.arange(first_index, first_index + W),
         position=position,
-        peak=colmax.astype(np.float64),
+        peak=peak,
         contrast=contrast,
         width=width,
         saturated=saturated,

@@ -307,3 +307,18 @@ def test_peak_search_matches_argmax(h: int, w: int, seed: int) -> None:
     np.testing.assert_array_equal(first, a.argmax(axis=0))
     np.testing.assert_array_equal(last, h - 1 - a[::-1].argmax(axis=0))
     np.testing.assert_array_equal(colmax, a.max(axis=0))
+
+
+def test_cached_constants_do_not_leak_between_frame_shapes() -> None:
+    # The extractor caches index/offset arrays per (rows, width, half_window): results on a
+    # frame must not depend on what ran before (other widths, dtypes, windows).
+    frame, truth = _frame(11)
+    first = extract_stripe(frame)
+    other, _ = _frame(12, width=333, height=97, dtype=np.uint16, scale=200.0)
+    extract_stripe(other, half_window=5)
+    extract_stripe(other, rows=True, roi=(0, 0, 97, 97), half_window=1)
+    again = extract_stripe(frame)
+    np.testing.assert_array_equal(again.position, first.position)
+    np.testing.assert_array_equal(again.valid, first.valid)
+    assert again.noise_dn == first.noise_dn
+    assert _rms(again.position, truth) <= 0.05
