@@ -1,0 +1,533 @@
+"""The result store: one row per cycle, committed before the caller may publish it.
+
+Synchronous (the service calls it from a worker thread). Every write is one transaction
+(``BEGIN IMMEDIATE`` on SQLite) that has committed when the method returns; transient lock or
+connection errors are retried a bounded number of times, then :class:`PersistenceError`.
+
+Times are aware UTC datetimes; lengths in the stored features are millimetres (the objects of
+``cellctl evaluate --json``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import uuid
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Engine, RowMapping
+
+from cellctl import __version__
+from cellctl.persistence.db import BEGIN_OPTION, with_retries
+from cellctl.persistence.errors import CycleNotFoundError, CycleStateError, PersistenceError
+from cellctl.persistence.tables import CYCLE_STATES, DECISIONS, audit_log, cycles
+
+if TYPE_CHECKING:
+    from cellctl.calibration.calfile import Calibration
+    from cellctl.evaluation.program import PartProgram
+
+T = TypeVar("T")
+FinalState = Literal["done", "fault", "aborted"]
+
+#: Columns of the CSV export and of :func:`cycle_csv` (one row per cycle and feature; a cycle
+#: without features, e.g. a fault, has one row with the feature columns empty). mm.
+CSV_COLUMNS: tuple[str, ...] = (
+    "cycle_id",
+    "part_id",
+    "finished_at",
+    "decision",
+    "state",
+    "fault_code",
+    "feature",
+    "nominal_x_mm",
+    "nominal_y_mm",
+    "nominal_z_mm",
+    "measured_x_mm",
+    "measured_y_mm",
+    "measured_z_mm",
+    "deviation_x_mm",
+    "deviation_y_mm",
+    "deviation_z_mm",
+    "status",
+)
+
+
+def utc_now() -> datetime:
+    return datetime.now(UTC)
+
+
+def iso_utc(value: datetime | None) -> str | None:
+    """ISO 8601 in UTC with a ``Z`` suffix and microseconds, or None."""
+    if value is None:
+        return None
+    return value.astimezone(UTC).replace(tzinfo=None).isoformat(timespec="microseconds") + "Z"
+
+
+def make_provenance(
+    program: PartProgram,
+    calibration: Calibration | None,
+    *,
+    software_version: str = __version__,
+) -> dict[str, Any]:
+    """The provenance dict :meth:`ResultStore.create_cycle` takes, from the active program
+    and calibration (``None``: uncompensated). The calibration's version is its
+    ``created_at``; its checksum is the sha256 of its document."""
+    return {
+        "program": {
+            "name": program.name,
+            "version": program.version,
+            "sha256": program.sha256,
+        },
+        "calibration": None
+        if calibration is None
+        else {
+            "name": calibration.name,
+            "version": calibration.created_at,
+            "checksum": calibration.checksum,
+        },
+        "software_version": software_version,
+    }
+
+
+def _provenance_columns(provenance: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate the provenance dict (see :func:`make_provenance`) into the flat columns."""
+    if not isinstance(provenance, Mapping):
+        raise PersistenceError(f"provenance must be a dict, got {type(provenance).__name__}")
+    program = provenance.get("program")
+    if not isinstance(program, Mapping):
+        raise PersistenceError("provenance needs 'program': {name, version, sha256}")
+    missing = [k for k in ("name", "version", "sha256") if not program.get(k)]
+    if missing:
+        raise PersistenceError(f"provenance 'program' lacks {', '.join(missing)}")
+    software = provenance.get("software_version")
+    if not isinstance(software, str) or not software:
+        raise PersistenceError("provenance needs 'software_version' (a non-empty string)")
+    cal = provenance.get("calibration")
+    if cal is not None and (
+        not isinstance(cal, Mapping) or not cal.get("name") or not cal.get("checksum")
+    ):
+        raise PersistenceError(
+            "provenance 'calibration' must be null (uncompensated) or "
+            "{name, version, checksum} with name and checksum"
+        )
+    return {
+        "program_name": str(program["name"]),
+        "program_version": str(program["version"]),
+        "program_sha256": str(program["sha256"]),
+        "software_version": software,
+        "calibration_name": None if cal is None else str(cal["name"]),
+        "calibration_version": None
+        if cal is None or cal.get("version") is None
+        else str(cal["version"]),
+        "calibration_checksum": None if cal is None else str(cal["checksum"]),
+    }
+
+
+def _json_safe(value: Any, what: str) -> Any:
+    """``value`` if it is strict JSON (no NaN/inf), else :class:`PersistenceError`."""
+    if value is None:
+        return None
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise PersistenceError(f"{what} is not storable as JSON: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """One stored cycle. ``features``: the feature objects of ``cellctl evaluate --json``
+    (mm); ``raw_measurements``: feature id -> [x, y, z] mm raw cell coordinates;
+    ``timings``: step -> seconds; ``result``: the whole evaluation object (or None)."""
+
+    cycle_id: str
+    part_id: str
+    state: str
+    decision: str | None
+    fault_code: int
+    fault_text: str
+    started_at: datetime
+    finished_at: datetime | None
+    features: list[dict[str, Any]]
+    provenance: dict[str, Any]
+    raw_measurements: dict[str, Any] | None
+    timings: dict[str, Any] | None
+    idempotency_key: str | None
+    result: dict[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """Exactly the ``GET /api/v1/cycles/{cycle_id}`` object of the contract, plus the
+        top-level keys ``provenance`` and ``timings``."""
+        return {
+            "cycle_id": self.cycle_id,
+            "part_id": self.part_id,
+            "state": self.state,
+            "decision": self.decision,
+            "fault_code": self.fault_code,
+            "fault_text": self.fault_text,
+            "started_at": iso_utc(self.started_at),
+            "finished_at": iso_utc(self.finished_at),
+            "features": self.features,
+            "provenance": self.provenance,
+            "timings": self.timings,
+        }
+
+    @classmethod
+    def from_row(cls, row: RowMapping) -> CycleRecord:
+        result = row["result"]
+        features = list(result.get("features", [])) if isinstance(result, dict) else []
+        return cls(
+            cycle_id=row["cycle_id"],
+            part_id=row["part_id"],
+            state=row["state"],
+            decision=row["decision"],
+            fault_code=int(row["fault_code"]),
+            fault_text=row["fault_text"],
+            started_at=row["started_at"],
+            finished_at=row["finished_at"],
+            features=features,
+            provenance=row["provenance"],
+            raw_measurements=row["raw_measurements"],
+            timings=row["timings"],
+            idempotency_key=row["idempotency_key"],
+            result=result,
+        )
+
+
+def _csv_cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ""
+    return str(value)
+
+
+def _csv_rows(record: CycleRecord) -> Iterable[list[str]]:
+    head = [
+        record.cycle_id,
+        record.part_id,
+        iso_utc(record.finished_at) or "",
+        record.decision or "",
+        record.state,
+        str(record.fault_code),
+    ]
+    if not record.features:
+        yield head + [""] * (len(CSV_COLUMNS) - len(head))
+        return
+    for f in record.features:
+        row = [*head, str(f.get("id", ""))]
+        for key in ("nominal_mm", "measured_mm", "deviation_mm"):
+            values = f.get(key) or [None, None, None]
+            row += [_csv_cell(v) for v in values]
+        row.append(str(f.get("status", "")))
+        yield row
+
+
+def records_csv(records: Iterable[CycleRecord]) -> str:
+    """CSV text (header :data:`CSV_COLUMNS`) of ``records``."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for record in records:
+        writer.writerows(_csv_rows(record))
+    return out.getvalue()
+
+
+def cycle_csv(record: CycleRecord) -> str:
+    """The per-cycle CSV of ``GET /api/v1/results/{cycle_id}.csv`` (the export's columns)."""
+    return records_csv([record])
+
+
+class ResultStore:
+    """Cycles, results and the audit log in ``engine`` (already upgraded: see
+    :func:`cellctl.persistence.db.upgrade`).
+
+    ``attempts``/``retry_delay_s``: bounded retries of a transaction on a locked database or a
+    lost connection (delays double), after which :class:`PersistenceError` is raised.
+    """
+
+    def __init__(self, engine: Engine, *, attempts: int = 5, retry_delay_s: float = 0.05) -> None:
+        if attempts < 1:
+            raise ValueError(f"attempts must be >= 1, got {attempts}")
+        self.engine = engine
+        self.attempts = attempts
+        self.retry_delay_s = retry_delay_s
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _write(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
+        def attempt() -> T:
+            with self.engine.begin() as conn:  # commits (durably) on leaving the block
+                return fn(conn)
+
+        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
+
+    def _read(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
+        def attempt() -> T:
+            with self.engine.connect().execution_options(**{BEGIN_OPTION: "DEFERRED"}) as conn:
+                return fn(conn)
+
+        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
+
+    @staticmethod
+    def _select(conn: sa.Connection, cycle_id: str) -> CycleRecord | None:
+        row = conn.execute(sa.select(cycles).where(cycles.c.cycle_id == cycle_id)).mappings()
+        first = row.first()
+        return None if first is None else CycleRecord.from_row(first)
+
+    # ------------------------------------------------------------------ cycles
+
+    def create_cycle(
+        self,
+        *,
+        part_id: str,
+        idempotency_key: str | None,
+        provenance: Mapping[str, Any],
+    ) -> CycleRecord:
+        """A new cycle in state ``running`` (committed). The same ``idempotency_key`` again
+        returns the existing record instead (whatever its state or part id): no new row."""
+        if not isinstance(part_id, str) or not part_id.strip():
+            raise PersistenceError("part_id must be a non-empty string")
+        if idempotency_key is not None and not idempotency_key:
+            raise PersistenceError("idempotency_key must be None or a non-empty string")
+        columns = _provenance_columns(provenance)
+        stored_provenance = _json_safe(dict(provenance), "provenance")
+
+        def existing(conn: sa.Connection) -> CycleRecord | None:
+            if idempotency_key is None:
+                return None
+            row = (
+                conn.execute(sa.select(cycles).where(cycles.c.idempotency_key == idempotency_key))
+                .mappings()
+                .first()
+            )
+            return None if row is None else CycleRecord.from_row(row)
+
+        def insert(conn: sa.Connection) -> CycleRecord:
+            found = existing(conn)
+            if found is not None:
+                return found
+            cycle_id = uuid.uuid4().hex
+            conn.execute(
+                sa.insert(cycles).values(
+                    cycle_id=cycle_id,
+                    part_id=part_id,
+                    idempotency_key=idempotency_key,
+                    state="running",
+                    decision=None,
+                    fault_code=0,
+                    fault_text="",
+                    started_at=utc_now(),
+                    finished_at=None,
+                    provenance=stored_provenance,
+                    **columns,
+                )
+            )
+            record = self._select(conn, cycle_id)
+            assert record is not None
+            return record
+
+        try:
+            return self._write("create_cycle", insert)
+        except PersistenceError as exc:
+            # Two writers with the same key (PostgreSQL: both passed the lookup): the unique
+            # constraint let one win; return its row.
+            if idempotency_key is not None and isinstance(exc.__cause__, sa.exc.IntegrityError):
+                found = self._read("create_cycle", existing)
+                if found is not None:
+                    return found
+            raise
+
+    def finish_cycle(
+        self,
+        cycle_id: str,
+        *,
+        state: FinalState,
+        decision: str | None,
+        fault_code: int,
+        fault_text: str,
+        result: Mapping[str, Any] | None,
+        raw_measurements: Mapping[str, Any] | None,
+        timings: Mapping[str, Any] | None,
+    ) -> CycleRecord:
+        """End a running cycle; committed (on disk) before it returns.
+
+        Invariants (also CHECK constraints): ``decision`` is None unless ``state == "done"``,
+        a done cycle has a decision and fault code 0, a fault has a non-zero code, ``accept``
+        never comes with a fault. ``result`` is the evaluation object (``features`` inside).
+        A repeat of the same finish (e.g. a retry after a lost commit acknowledgement)
+        returns the stored record; any other change of a finished cycle is refused."""
+        if state not in CYCLE_STATES or state == "running":
+            raise CycleStateError(f"final state must be done, fault or aborted, not {state!r}")
+        if decision is not None and decision not in DECISIONS:
+            raise CycleStateError(f"decision must be accept, reject or None, not {decision!r}")
+        if not isinstance(fault_code, int) or fault_code < 0:
+            raise CycleStateError(f"fault_code must be an int >= 0, got {fault_code!r}")
+        if decision is not None and state != "done":
+            raise CycleStateError(f"no decision unless done: state {state!r} with {decision!r}")
+        if state == "done" and (decision is None or fault_code != 0):
+            raise CycleStateError("a done cycle needs a decision and fault code 0")
+        if state == "fault" and fault_code == 0:
+            raise CycleStateError("a fault needs a non-zero fault code")
+        values = {
+            "state": state,
+            "decision": decision,
+            "fault_code": fault_code,
+            "fault_text": str(fault_text),
+            "result": _json_safe(None if result is None else dict(result), "result"),
+            "raw_measurements": _json_safe(
+                None if raw_measurements is None else dict(raw_measurements), "raw_measurements"
+            ),
+            "timings": _json_safe(None if timings is None else dict(timings), "timings"),
+        }
+
+        def update(conn: sa.Connection) -> CycleRecord:
+            done = conn.execute(
+                sa.update(cycles)
+                .where(cycles.c.cycle_id == cycle_id, cycles.c.state == "running")
+                .values(finished_at=utc_now(), **values)
+            )
+            record = self._select(conn, cycle_id)
+            if record is None:
+                raise CycleNotFoundError(f"no cycle {cycle_id!r}")
+            if done.rowcount == 0 and (record.state, record.decision, record.fault_code) != (
+                state,
+                decision,
+                fault_code,
+            ):
+                raise CycleStateError(
+                    f"cycle {cycle_id} is already {record.state}"
+                    f"{' (' + record.decision + ')' if record.decision else ''}; not changed"
+                )
+            return record
+
+        return self._write("finish_cycle", update)
+
+    def abort_running(self, reason: str, *, fault_code: int = 0) -> list[str]:
+        """Mark every ``running`` cycle ``aborted`` with ``reason`` as fault text (at start-up,
+        after a crash or kill). Returns their ids, oldest first."""
+
+        def abort(conn: sa.Connection) -> list[str]:
+            ids = list(
+                conn.execute(
+                    sa.select(cycles.c.cycle_id)
+                    .where(cycles.c.state == "running")
+                    .order_by(cycles.c.started_at, cycles.c.cycle_id)
+                ).scalars()
+            )
+            if ids:
+                conn.execute(
+                    sa.update(cycles)
+                    .where(cycles.c.cycle_id.in_(ids), cycles.c.state == "running")
+                    .values(
+                        state="aborted",
+                        decision=None,
+                        fault_code=fault_code,
+                        fault_text=str(reason),
+                        finished_at=utc_now(),
+                    )
+                )
+            return ids
+
+        return self._write("abort_running", abort)
+
+    def get(self, cycle_id: str) -> CycleRecord | None:
+        """The cycle, or None when there is no such id."""
+        return self._read("get", lambda conn: self._select(conn, cycle_id))
+
+    def list_results(
+        self, *, part_id: str | None = None, since: datetime | None = None, limit: int = 100
+    ) -> list[CycleRecord]:
+        """Cycles of every state, newest first (by start time), started at or after ``since``
+        (aware datetime), for ``part_id`` if given; at most ``limit`` (>= 1)."""
+        if limit < 1:
+            raise PersistenceError(f"limit must be >= 1, got {limit}")
+        query = sa.select(cycles)
+        if part_id is not None:
+            query = query.where(cycles.c.part_id == part_id)
+        if since is not None:
+            query = query.where(cycles.c.started_at >= _aware(since, "since"))
+        query = query.order_by(cycles.c.started_at.desc(), cycles.c.cycle_id.desc()).limit(limit)
+        return self._read(
+            "list_results",
+            lambda conn: [CycleRecord.from_row(r) for r in conn.execute(query).mappings()],
+        )
+
+    def iter_since(self, since: datetime | None) -> list[CycleRecord]:
+        """Every cycle started at or after ``since`` (None: all), oldest first."""
+        query = sa.select(cycles)
+        if since is not None:
+            query = query.where(cycles.c.started_at >= _aware(since, "since"))
+        query = query.order_by(cycles.c.started_at, cycles.c.cycle_id)
+        return self._read(
+            "export",
+            lambda conn: [CycleRecord.from_row(r) for r in conn.execute(query).mappings()],
+        )
+
+    def export(self, since: datetime | None, fmt: Literal["csv", "json"]) -> str:
+        """Cycles started at or after ``since``, oldest first: CSV (:data:`CSV_COLUMNS`, one
+        row per cycle and feature) or JSON ``{"since", "count", "cycles": [...]}`` with each
+        cycle's contract object plus ``raw_measurements`` and ``idempotency_key``."""
+        if fmt not in ("csv", "json"):
+            raise PersistenceError(f"export format must be csv or json, not {fmt!r}")
+        records = self.iter_since(since)
+        if fmt == "csv":
+            return records_csv(records)
+        doc = {
+            "since": iso_utc(since),
+            "count": len(records),
+            "cycles": [
+                {
+                    **r.to_json(),
+                    "raw_measurements": r.raw_measurements,
+                    "idempotency_key": r.idempotency_key,
+                }
+                for r in records
+            ],
+        }
+        return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+
+    # ------------------------------------------------------------------ audit
+
+    def audit(
+        self, *, actor_role: str, actor_name: str, action: str, detail: Mapping[str, Any]
+    ) -> None:
+        """Append an audit entry (committed)."""
+        row = {
+            "at": utc_now(),
+            "actor_role": str(actor_role),
+            "actor_name": str(actor_name),
+            "action": str(action),
+            "detail": _json_safe(dict(detail), "audit detail"),
+        }
+        self._write("audit", lambda conn: conn.execute(sa.insert(audit_log).values(**row)))
+
+    def list_audit(self, limit: int = 100) -> list[dict[str, Any]]:
+        """The newest ``limit`` audit entries, newest first, as JSON-ready dicts."""
+        query = sa.select(audit_log).order_by(audit_log.c.id.desc()).limit(limit)
+
+        def read(conn: sa.Connection) -> list[dict[str, Any]]:
+            return [
+                {
+                    "id": r["id"],
+                    "at": iso_utc(r["at"]),
+                    "actor_role": r["actor_role"],
+                    "actor_name": r["actor_name"],
+                    "action": r["action"],
+                    "detail": r["detail"],
+                }
+                for r in conn.execute(query).mappings()
+            ]
+
+        return self._read("list_audit", read)
+
+
+def _aware(value: datetime, what: str) -> datetime:
+    if value.tzinfo is None:
+        raise PersistenceError(f"{what} must be an aware datetime (UTC), got naive {value}")
+    return value.astimezone(UTC)

@@ -1,0 +1,114 @@
+"""The schema (SQLAlchemy 2 Core). Alembic's ``versions/`` must create exactly this metadata
+(tests/persistence/test_migrations.py compares them).
+
+Times are stored as UTC: :class:`UTCDateTime` keeps naive UTC on SQLite (which has no time
+zones) and ``timestamptz`` on PostgreSQL, and always returns aware UTC datetimes.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Dialect
+
+CYCLE_STATES = ("running", "done", "fault", "aborted")
+DECISIONS = ("accept", "reject")
+
+metadata = sa.MetaData(
+    naming_convention={
+        "ix": "ix_%(table_name)s_%(column_0_name)s",
+        "uq": "uq_%(table_name)s_%(column_0_name)s",
+        "ck": "ck_%(table_name)s_%(constraint_name)s",
+        "pk": "pk_%(table_name)s",
+    }
+)
+
+
+class UTCDateTime(sa.TypeDecorator[datetime]):
+    """Aware UTC datetimes in, aware UTC datetimes out; naive input is refused."""
+
+    impl = sa.DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: give an aware (UTC) datetime")
+        value = value.astimezone(UTC)
+        # SQLite has no zone: store naive UTC so string order is time order.
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: Any, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value.astimezone(UTC)
+
+
+def _in(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+cycles = sa.Table(
+    "cycles",
+    metadata,
+    sa.Column("cycle_id", sa.String(64), primary_key=True),
+    sa.Column("part_id", sa.String(200), nullable=False),
+    sa.Column("idempotency_key", sa.String(200), nullable=True, unique=True),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.Column("decision", sa.String(16), nullable=True),
+    sa.Column("fault_code", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("fault_text", sa.Text, nullable=False),
+    sa.Column("started_at", UTCDateTime, nullable=False),
+    sa.Column("finished_at", UTCDateTime, nullable=True),
+    # Provenance, flat so results can be queried by calibration / program version.
+    sa.Column("calibration_name", sa.String(200), nullable=True),
+    sa.Column("calibration_version", sa.String(200), nullable=True),
+    sa.Column("calibration_checksum", sa.String(128), nullable=True),
+    sa.Column("program_name", sa.String(200), nullable=False),
+    sa.Column("program_version", sa.String(100), nullable=False),
+    sa.Column("program_sha256", sa.String(64), nullable=False),
+    sa.Column("software_version", sa.String(100), nullable=False),
+    sa.Column("provenance", sa.JSON, nullable=False),
+    # The evaluation object of `cellctl evaluate --json` (features, fit, reasons ...).
+    sa.Column("result", sa.JSON, nullable=True),
+    # feature id -> [x, y, z] mm, raw cell coordinates before compensation: re-evaluable.
+    sa.Column("raw_measurements", sa.JSON, nullable=True),
+    sa.Column("timings", sa.JSON, nullable=True),
+    sa.CheckConstraint(_in("state", CYCLE_STATES), name="state_known"),
+    sa.CheckConstraint(f"decision IS NULL OR {_in('decision', DECISIONS)}", name="decision_known"),
+    # The invariant of the contract, also at the database: no decision unless done ...
+    sa.CheckConstraint("decision IS NULL OR state = 'done'", name="decision_only_when_done"),
+    sa.CheckConstraint("state <> 'done' OR decision IS NOT NULL", name="done_has_decision"),
+    # ... and never accept with a fault.
+    sa.CheckConstraint(
+        "NOT (decision = 'accept' AND fault_code <> 0)", name="no_accept_with_fault"
+    ),
+    sa.CheckConstraint("state <> 'done' OR fault_code = 0", name="done_without_fault"),
+    sa.CheckConstraint("state <> 'fault' OR fault_code <> 0", name="fault_has_code"),
+    sa.CheckConstraint("fault_code >= 0", name="fault_code_nonnegative"),
+    sa.CheckConstraint(
+        "(state = 'running' AND finished_at IS NULL) "
+        "OR (state <> 'running' AND finished_at IS NOT NULL)",
+        name="finished_iff_not_running",
+    ),
+)
+sa.Index("ix_cycles_started_at", cycles.c.started_at)
+sa.Index("ix_cycles_part_id", cycles.c.part_id)
+sa.Index("ix_cycles_state", cycles.c.state)
+
+audit_log = sa.Table(
+    "audit_log",
+    metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("at", UTCDateTime, nullable=False),
+    sa.Column("actor_role", sa.String(32), nullable=False),
+    sa.Column("actor_name", sa.String(200), nullable=False),
+    sa.Column("action", sa.String(100), nullable=False),
+    sa.Column("detail", sa.JSON, nullable=False),
+)
+sa.Index("ix_audit_log_at", audit_log.c.at)
