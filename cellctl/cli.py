@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from cellctl import __version__
 from cellctl.errors import CellctlError
 from cellctl.persistence.cli import add_results_parser
+from cellctl.service.cli import add_serve_parser, add_sim_parser
 from cellctl.vision.stripe_cli import add_bench_stripe_parser, add_stripe_parser
 
 if TYPE_CHECKING:
@@ -755,6 +756,8 @@ COMMANDS: list[Builder] = [
     add_stripe_parser,
     _build_bench,
     _build_sim_hardware,
+    add_sim_parser,
+    add_serve_parser,
     add_results_parser,
 ]
 

@@ -1,0 +1,733 @@
+"""The inspection cycle: an explicit state machine that drives the cell through one part.
+
+The :class:`Sequencer` knows the hardware only through the :mod:`drivers.base` Protocols
+(:class:`~drivers.base.Gantry`, :class:`~drivers.base.Scara`, :class:`~drivers.base.LaserHead`),
+so it cannot tell real devices from simulated ones. One cycle (docs/sequencer.md):
+
+1. interlocks: gantry (no e-stop, door closed, no alarm, homed), SCARA (no fault, homed),
+   laser head (no error; laser switched on);
+2. each flange feature of the part program: gantry to its pose, ``laser.measure_point()``;
+3. each lower-arm pose: SCARA to its named pose and gantry to the pose's position (both at
+   once), measure;
+4. SCARA back to HOME while the readings are evaluated (``evaluate_part``) in a process pool,
+   never in the event loop.
+
+Raw reading (cell frame, mm) = actual gantry X (mean of X1, X2), Y, Z + the sensor-frame
+vector of the head. That holds for the nominal head mounting (sensor axes parallel to the
+gantry axes) and R = 0, which the point cycle requires of every pose; the vision calibration's
+mounting is not applied here.
+
+Any exception, timeout, interlock or cancellation stops motion (``stop()`` of gantry and SCARA,
+best effort, bounded), ends the cycle as ``fault`` with a :class:`FaultCode` and text, and
+never gives a decision.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import math
+import multiprocessing
+import time
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
+
+from cellctl.errors import PartProgramError
+from cellctl.evaluation.evaluate import EvaluationResult, evaluate_part
+from cellctl.evaluation.program import GantryPose, PartProgram
+from cellctl.sequencer.faults import (
+    Device,
+    DeviceCallError,
+    FaultCode,
+    IllegalTransition,
+    InvalidMeasurement,
+    ResetRefused,
+    fault_from_exception,
+)
+from cellctl.sequencer.state import CellState, check_transition
+from drivers.base import Gantry, GantryPosition, LaserHead, Scara
+from drivers.errors import (
+    CommandTimeout,
+    DeviceFault,
+    EmergencyStop,
+    HeartbeatLost,
+    InterlockOpen,
+    NotConnectedError,
+)
+
+if TYPE_CHECKING:
+    from cellctl.calibration.calfile import Calibration
+
+T = TypeVar("T")
+EventSink = Callable[[dict[str, Any]], Awaitable[None]]
+OutcomeState = Literal["done", "fault", "aborted"]
+Decision = Literal["accept", "reject"]
+
+SCARA_HOME = "HOME"
+# Each step's time appears in ``timings`` under its measured id (P1, P5.1, ...) or these names.
+STEP_INTERLOCKS = "interlocks"
+STEP_EVALUATE = "evaluate"
+
+
+@dataclass(frozen=True)
+class MeasureStep:
+    """One measurement: the reading ``id``, where the gantry goes (cell frame, mm) and, for a
+    lower-arm pose, the named SCARA pose that presents the arm."""
+
+    id: str
+    gantry: GantryPose
+    scara_pose: str | None = None
+
+
+def plan_steps(program: PartProgram) -> tuple[MeasureStep, ...]:
+    """The measuring steps of ``program``: flange features first, then lower-arm poses.
+
+    Raises PartProgramError when a step has no gantry pose or R != 0 (the raw-reading formula
+    raw = axes + sensor vector holds only for R = 0 with the nominal mounting).
+    """
+    steps: list[MeasureStep] = []
+    for f in program.flange_features:
+        steps.append(_step(f.id, f.gantry_pose, None, program))
+    for f in program.lower_arm_features:
+        for pose in f.poses:
+            steps.append(_step(pose.id, pose.gantry_pose, pose.scara_pose, program))
+    return tuple(steps)
+
+
+def _step(
+    mid: str, pose: GantryPose | None, scara: str | None, program: PartProgram
+) -> MeasureStep:
+    if pose is None:
+        raise PartProgramError(
+            f"measurement {mid} has no gantry_pose: the cycle cannot measure it",
+            path=program.source or None,
+        )
+    if pose.r_deg != 0.0:
+        raise PartProgramError(
+            f"measurement {mid}: gantry_pose r_deg = {pose.r_deg}; the point cycle supports "
+            "R = 0 only (raw reading = axis positions + sensor vector)",
+            path=program.source or None,
+        )
+    return MeasureStep(mid, pose, scara)
+
+
+@dataclass(frozen=True)
+class StepProgress:
+    """The step the running cycle is in: ``name`` (a measured id, "interlocks", "evaluate"),
+    1-based ``index`` of ``total``."""
+
+    cycle_id: str
+    name: str
+    index: int
+    total: int
+
+
+@dataclass
+class CycleOutcome:
+    """How a cycle ended. ``decision`` is None unless ``state == "done"``.
+
+    ``raw_measurements``: id -> [x, y, z] raw cell readings (mm) of every point measured before
+    the end (all of them for a finished cycle). ``timings`` (s): one entry per step (measured
+    id, "interlocks", "evaluate"), ``evaluation_s`` (the evaluation's own duration in the pool,
+    mostly hidden behind the SCARA's return), and ``total_s``, ``motion_s`` (waiting on gantry/SCARA
+    motion), ``sensor_s`` (waiting on the laser head), ``processing_s`` (waiting on the
+    evaluation in the pool), ``overhead_s`` (the rest: the software's own time) and
+    ``non_motion_s`` (total minus motion).
+    """
+
+    cycle_id: str
+    part_id: str
+    state: OutcomeState
+    decision: Decision | None
+    fault_code: FaultCode
+    fault_text: str
+    evaluation: EvaluationResult | None
+    raw_measurements: dict[str, list[float]]
+    timings: dict[str, float]
+
+    def __post_init__(self) -> None:
+        if self.state != "done" and self.decision is not None:
+            raise ValueError("a cycle that did not finish has no decision")
+        if self.state == "done" and self.fault_code != FaultCode.NONE:
+            raise ValueError("a finished cycle has fault code 0")
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-friendly form: the outcome fields plus ``features`` as ``cellctl evaluate``."""
+        return {
+            "cycle_id": self.cycle_id,
+            "part_id": self.part_id,
+            "state": self.state,
+            "decision": self.decision,
+            "fault_code": int(self.fault_code),
+            "fault_text": self.fault_text,
+            "features": [] if self.evaluation is None else self.evaluation.to_json()["features"],
+            "raw_measurements": self.raw_measurements,
+            "timings": self.timings,
+        }
+
+
+@dataclass
+class _Clock:
+    """Per-cycle time accounting: wall time spent awaiting each kind of wait."""
+
+    start: float = field(default_factory=time.perf_counter)
+    motion_s: float = 0.0
+    sensor_s: float = 0.0
+    processing_s: float = 0.0
+    steps: dict[str, float] = field(default_factory=dict)
+
+    async def wait(self, kind: Literal["motion", "sensor", "processing"], aw: Awaitable[T]) -> T:
+        t0 = time.perf_counter()
+        try:
+            return await aw
+        finally:
+            dt = time.perf_counter() - t0
+            setattr(self, f"{kind}_s", getattr(self, f"{kind}_s") + dt)
+
+    def timings(self) -> dict[str, float]:
+        total = time.perf_counter() - self.start
+        out = dict(self.steps)
+        out.update(
+            total_s=total,
+            motion_s=self.motion_s,
+            sensor_s=self.sensor_s,
+            processing_s=self.processing_s,
+            overhead_s=total - self.motion_s - self.sensor_s - self.processing_s,
+            non_motion_s=total - self.motion_s,
+        )
+        return out
+
+
+def _evaluate_job(
+    raw: dict[str, list[float]],
+    program: PartProgram,
+    calibration: Calibration | None,
+    options: dict[str, Any],
+) -> EvaluationResult:
+    """Runs in the worker process."""
+    return evaluate_part(raw, program, calibration, **options)
+
+
+def _warm_up() -> bool:
+    """Runs in the worker process: imports the evaluation there before the first cycle."""
+    import cellctl.evaluation.evaluate  # noqa: F401
+
+    return True
+
+
+async def _call(device: Device, aw: Awaitable[T]) -> T:
+    """Await a driver call and tag its exception with the device it came from."""
+    try:
+        return await aw
+    except asyncio.CancelledError:
+        raise
+    except Exception as exc:
+        raise DeviceCallError(device, exc) from exc
+
+
+def _check_vector(mid: str, v: object) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(c) for c in v)  # type: ignore[attr-defined]
+    except (TypeError, ValueError) as exc:
+        raise InvalidMeasurement(f"laser reading for {mid} is not three numbers: {v!r}") from exc
+    if not all(math.isfinite(c) for c in (x, y, z)):
+        raise InvalidMeasurement(f"laser reading for {mid} is not finite: {(x, y, z)}")
+    return x, y, z
+
+
+class Sequencer:
+    """The cell's state machine and inspection cycle (module docstring).
+
+    ``program``: the part program (its poses are checked at construction, PartProgramError);
+    ``calibration``: the active calibration (None: no compensation); ``on_event``: awaited
+    with every state change (``{"type": "state", ...}``) and step (``{"type": "step", ...}``);
+    a failing sink is ignored. ``on_outcome``: awaited with the outcome *before* the cell
+    leaves "running" (the service commits the result there, so nothing reports ready before
+    the result is stored); if it raises, the cycle ends in fault PERSISTENCE_FAILED.
+    ``executor``: the process pool for the evaluation; None = a private single-worker pool,
+    created lazily and shut down by :meth:`close`. Times in seconds. ``overlap=False`` moves
+    one device at a time (for cells where the SCARA and the gantry share space).
+    ``evaluate_options``: keyword arguments for ``evaluate_part`` (e.g. ``fit_method``).
+    """
+
+    def __init__(
+        self,
+        gantry: Gantry,
+        scara: Scara,
+        laser: LaserHead,
+        *,
+        program: PartProgram,
+        calibration: Calibration | None = None,
+        on_event: EventSink | None = None,
+        executor: concurrent.futures.Executor | None = None,
+        on_outcome: Callable[[CycleOutcome], Awaitable[None]] | None = None,
+        overlap: bool = True,
+        move_timeout_s: float = 30.0,
+        home_timeout_s: float = 120.0,
+        measure_timeout_s: float = 2.0,
+        status_timeout_s: float = 1.0,
+        stop_timeout_s: float = 0.5,
+        connect_timeout_s: float = 5.0,
+        evaluate_options: Mapping[str, Any] | None = None,
+    ) -> None:
+        for name, value in (
+            ("move_timeout_s", move_timeout_s),
+            ("home_timeout_s", home_timeout_s),
+            ("measure_timeout_s", measure_timeout_s),
+            ("status_timeout_s", status_timeout_s),
+            ("stop_timeout_s", stop_timeout_s),
+            ("connect_timeout_s", connect_timeout_s),
+        ):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        self.gantry = gantry
+        self.scara = scara
+        self.laser = laser
+        self.program = program
+        self.steps = plan_steps(program)
+        self._calibration = calibration
+        self.on_event = on_event
+        self.on_outcome = on_outcome
+        self.overlap = overlap
+        self.move_timeout_s = move_timeout_s
+        self.home_timeout_s = home_timeout_s
+        self.measure_timeout_s = measure_timeout_s
+        self.status_timeout_s = status_timeout_s
+        self.stop_timeout_s = stop_timeout_s
+        self.connect_timeout_s = connect_timeout_s
+        self.evaluate_options = dict(evaluate_options or {})
+        self._executor = executor
+        self._own_executor: concurrent.futures.ProcessPoolExecutor | None = None
+        self._state = CellState.IDLE
+        self.fault_code = FaultCode.NONE
+        self.fault_text = ""
+        self.step: StepProgress | None = None
+        self.cycle_id: str | None = None
+        self.part_id: str | None = None
+        self._task: asyncio.Task[Any] | None = None
+        self._busy = asyncio.Lock()
+
+    # -- state ---------------------------------------------------------------------------
+
+    @property
+    def state(self) -> CellState:
+        return self._state
+
+    @property
+    def ready(self) -> bool:
+        return self._state is CellState.READY
+
+    @property
+    def calibration(self) -> Calibration | None:
+        return self._calibration
+
+    def activate_calibration(self, calibration: Calibration | None) -> None:
+        """Make ``calibration`` the active one (not while a cycle runs)."""
+        if self._state in (CellState.RUNNING, CellState.HOMING):
+            raise IllegalTransition(f"cannot change the calibration while {self._state}")
+        self._calibration = calibration
+
+    async def _set_state(
+        self, new: CellState, code: FaultCode = FaultCode.NONE, text: str = ""
+    ) -> None:
+        check_transition(self._state, new)
+        self._state = new
+        self.fault_code = code
+        self.fault_text = text
+        await self._emit(
+            {"type": "state", "state": str(new), "fault_code": int(code), "fault_text": text}
+        )
+
+    async def _fail(self, exc: BaseException) -> tuple[FaultCode, str]:
+        code, text = fault_from_exception(exc)
+        await self._set_state(
+            CellState.ESTOP if code == FaultCode.ESTOP else CellState.FAULT, code, text
+        )
+        return code, text
+
+    async def _emit(self, event: dict[str, Any]) -> None:
+        if self.on_event is None:
+            return
+        # The event sink is a display path: its failure must not decide a cycle.
+        with contextlib.suppress(Exception):
+            await self.on_event(event)
+
+    # -- executor ------------------------------------------------------------------------
+
+    def _pool(self) -> concurrent.futures.Executor:
+        if self._executor is not None:
+            return self._executor
+        if self._own_executor is None:
+            # forkserver: no fork of this (threaded) process with its event loop and links.
+            self._own_executor = concurrent.futures.ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("forkserver")
+            )
+        return self._own_executor
+
+    async def _in_pool(self, fn: Callable[..., T], *args: Any) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._pool(), fn, *args)
+
+    async def close(self) -> None:
+        """Cancel a running cycle and shut the private process pool down (the caller's
+        executor and the drivers are left alone)."""
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+            with contextlib.suppress(BaseException):
+                await self._task
+        pool, self._own_executor = self._own_executor, None
+        if pool is not None:
+            await asyncio.to_thread(pool.shutdown, True, cancel_futures=True)
+
+    # -- commands ------------------------------------------------------------------------
+
+    async def home(self) -> None:
+        """Connect the devices, home gantry and SCARA (together), switch the laser on, warm
+        the process pool up, check the interlocks; idle/ready -> homing -> ready. A failure
+        ends in fault (or estop) and is re-raised."""
+        async with self._busy:
+            if self._state not in (CellState.IDLE, CellState.READY):
+                raise IllegalTransition(
+                    f"home is for idle or ready, the cell is {self._state} (fault/estop: reset)"
+                )
+            await self._set_state(CellState.HOMING)
+            try:
+                await self._home_devices(gantry=True, scara=True)
+                await self._in_pool(_warm_up)
+                await self._check_interlocks()
+            except BaseException as exc:
+                await self._stop_motion()
+                await self._fail(exc)
+                raise
+            await self._set_state(CellState.READY)
+
+    async def _connect_all(self) -> None:
+        t = self.connect_timeout_s
+        await asyncio.gather(
+            _call("gantry", self.gantry.connect(timeout_s=t)),
+            _call("scara", self.scara.connect(timeout_s=t)),
+            _call("laser", self.laser.connect(timeout_s=t)),
+        )
+
+    async def _home_devices(self, *, gantry: bool, scara: bool) -> None:
+        await self._connect_all()
+        t = self.home_timeout_s
+        # Homing takes the gantry's Z up first; the SCARA homes below the part at the same time.
+        moves = []
+        if gantry:
+            moves.append(_call("gantry", self.gantry.home(timeout_s=t)))
+        if scara:
+            moves.append(_call("scara", self.scara.home(timeout_s=t)))
+        await self._together(moves)
+        await _call("laser", self.laser.laser(True, timeout_s=self.status_timeout_s))
+
+    async def _together(self, moves: Sequence[Awaitable[Any]]) -> list[Any]:
+        """Run awaitables concurrently (or one after the other without overlap); the first
+        failure cancels the rest and is raised as itself (not as an ExceptionGroup)."""
+        if not self.overlap or len(moves) <= 1:
+            return [await m for m in moves]
+        tasks = [asyncio.ensure_future(m) for m in moves]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+            for t in tasks:
+                error = t.exception() if t.done() and not t.cancelled() else None
+                if error is not None:
+                    raise error
+            return [t.result() for t in tasks]
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    async def reset(self) -> None:
+        """Leave fault/estop once the cause is cleared: reconnect, reset the drivers' alarms,
+        re-check every status, re-home what lost its reference; -> ready. In ready: nothing
+        to do. Raises :class:`ResetRefused` (the cell stays in fault/estop, with the cause
+        found now) when the cause persists, IllegalTransition in other states."""
+        async with self._busy:
+            if self._state is CellState.READY:
+                return
+            if self._state not in (CellState.FAULT, CellState.ESTOP):
+                raise IllegalTransition(f"reset is for fault or estop, the cell is {self._state}")
+            try:
+                await self._links_up()
+                t = self.status_timeout_s
+                await _call("gantry", self.gantry.reset(timeout_s=t))
+                await _call("scara", self.scara.reset(timeout_s=t))
+                g = await _call("gantry", self.gantry.status(timeout_s=t))
+                s = await _call("scara", self.scara.status(timeout_s=t))
+                self._check_safety(g.estop, g.door_closed)
+                need_gantry, need_scara = not g.homed, not s.homed
+                if need_gantry or need_scara:
+                    await self._set_state(CellState.HOMING)
+                    await self._home_devices(gantry=need_gantry, scara=need_scara)
+                await self._check_interlocks()
+            except BaseException as exc:
+                await self._stop_motion()
+                if self._state is CellState.HOMING:
+                    await self._fail(exc)
+                    raise
+                code, text = await self._fail(exc)
+                if isinstance(exc, asyncio.CancelledError):
+                    raise
+                raise ResetRefused(f"reset refused: {text}", code=code) from exc
+            await self._set_state(CellState.READY)
+
+    async def _links_up(self) -> None:
+        """Connect all devices and read each status once, retrying link-type failures
+        (reconnect under way, a heartbeat that has not ticked yet since the cause was cleared)
+        for up to ``connect_timeout_s``."""
+        loop = asyncio.get_running_loop()
+        until = loop.time() + self.connect_timeout_s
+        t = self.status_timeout_s
+        while True:
+            try:
+                await self._connect_all()
+                await _call("gantry", self.gantry.status(timeout_s=t))
+                await _call("scara", self.scara.status(timeout_s=t))
+                await _call("laser", self.laser.status(timeout_s=t))
+                return
+            except DeviceCallError as exc:
+                transient = (NotConnectedError, HeartbeatLost, CommandTimeout)
+                if not isinstance(exc.error, transient) or loop.time() >= until:
+                    raise
+                await asyncio.sleep(0.05)
+
+    def cancel(self) -> bool:
+        """Request cancellation of the running cycle (it ends in fault CANCELLED). False when
+        no cycle runs."""
+        if self._state is not CellState.RUNNING or self._task is None or self._task.done():
+            return False
+        self._task.cancel()
+        return True
+
+    # -- the cycle -----------------------------------------------------------------------
+
+    async def run_cycle(self, cycle_id: str, part_id: str) -> CycleOutcome:
+        """Measure and evaluate one part: ready -> running -> ready (done) or fault/estop.
+
+        Raises IllegalTransition unless ready. Never raises for a fault of the cycle: the
+        outcome carries it. If the *caller* is cancelled, motion is stopped, the cell goes to
+        fault CANCELLED and CancelledError propagates.
+        """
+        outcome, _ = await self.run_measurement(cycle_id, part_id, _evaluate_job)
+        return outcome
+
+    async def run_measurement(
+        self,
+        cycle_id: str,
+        part_id: str,
+        job: Callable[..., Any],
+        *extra: Any,
+    ) -> tuple[CycleOutcome, Any]:
+        """Run a cycle whose processing is ``job(raw, program, calibration, options, *extra)``
+        in the process pool (module level, picklable). The job returns the EvaluationResult,
+        or a tuple whose first item is one; the whole job result is returned beside the
+        outcome (None on fault). Used by :func:`run_cycle` and the golden-sample cycle."""
+        async with self._busy:
+            if self._state is not CellState.READY:
+                raise IllegalTransition(f"cannot start a cycle: the cell is {self._state}")
+            await self._set_state(CellState.RUNNING)
+            self.cycle_id, self.part_id = cycle_id, part_id
+            task = asyncio.create_task(
+                self._cycle(cycle_id, part_id, job, extra), name=f"cycle-{cycle_id}"
+            )
+            self._task = task
+            try:
+                try:
+                    # Shielded: cancel() cancels the task itself, which turns that into a
+                    # CANCELLED outcome; a cancelled *caller* lands below.
+                    outcome, result = await asyncio.shield(task)
+                except asyncio.CancelledError:
+                    # Let the task stop motion and record the fault, then propagate.
+                    task.cancel()
+                    with contextlib.suppress(BaseException):
+                        await task
+                    raise
+                if self.on_outcome is not None:
+                    try:
+                        await self.on_outcome(outcome)
+                    except Exception as exc:
+                        text = f"{FaultCode.PERSISTENCE_FAILED.text}: {exc}"
+                        outcome = CycleOutcome(
+                            cycle_id, part_id, "fault", None, FaultCode.PERSISTENCE_FAILED,
+                            text, None, outcome.raw_measurements, outcome.timings,
+                        )  # fmt: skip
+                        result = None
+                if outcome.state == "done":
+                    await self._set_state(CellState.READY)
+                else:
+                    state = CellState.ESTOP if outcome.fault_code == FaultCode.ESTOP else None
+                    await self._set_state(
+                        state or CellState.FAULT, outcome.fault_code, outcome.fault_text
+                    )
+                return outcome, result
+            finally:
+                self._task = None
+                self.step = None
+                self.cycle_id = None
+                if self._state is CellState.RUNNING:
+                    # Only reached when the caller was cancelled.
+                    await self._set_state(
+                        CellState.FAULT, FaultCode.CANCELLED, FaultCode.CANCELLED.text
+                    )
+
+    async def _progress(self, cycle_id: str, name: str, index: int, total: int) -> None:
+        self.step = StepProgress(cycle_id, name, index, total)
+        await self._emit(
+            {"type": "step", "cycle_id": cycle_id, "step": name, "index": index, "total": total}
+        )
+
+    async def _cycle(
+        self, cycle_id: str, part_id: str, job: Callable[..., Any], extra: tuple[Any, ...]
+    ) -> tuple[CycleOutcome, Any]:
+        clock = _Clock()
+        raw: dict[str, list[float]] = {}
+        total = len(self.steps) + 2
+        scara_at: str | None = None  # the pose of the last SCARA move (awaited or pending)
+        pending: asyncio.Task[None] | None = None
+        job_task: asyncio.Future[Any] | None = None
+        try:
+            await self._progress(cycle_id, STEP_INTERLOCKS, 1, total)
+            t0 = time.perf_counter()
+            await self._check_interlocks()
+            clock.steps[STEP_INTERLOCKS] = time.perf_counter() - t0
+            first_arm = next((s.scara_pose for s in self.steps if s.scara_pose), None)
+            if self.overlap and first_arm is not None:
+                # The SCARA presents the first arm while the gantry measures the flanges.
+                pending = asyncio.create_task(self._scara_to(first_arm), name="scara-preposition")
+                scara_at = first_arm
+            for i, step in enumerate(self.steps, start=2):
+                await self._progress(cycle_id, step.id, i, total)
+                if pending is not None and pending.done():
+                    pending.result()  # a pre-positioning that failed ends the cycle now
+                t0 = time.perf_counter()
+                moves: list[Awaitable[Any]] = [self._gantry_to(step.gantry)]
+                if step.scara_pose is not None:
+                    if pending is not None and scara_at == step.scara_pose:
+                        moves.append(pending)
+                    else:
+                        if pending is not None:
+                            await clock.wait("motion", pending)
+                        moves.append(self._scara_to(step.scara_pose))
+                        scara_at = step.scara_pose
+                    pending = None
+                results = await clock.wait("motion", self._together(moves))
+                position: GantryPosition = results[0]
+                vector = await clock.wait(
+                    "sensor",
+                    _call("laser", self.laser.measure_point(timeout_s=self.measure_timeout_s)),
+                )
+                x, y, z = _check_vector(step.id, vector)
+                raw[step.id] = [position.x_mm + x, position.y_mm + y, position.z_mm + z]
+                clock.steps[step.id] = time.perf_counter() - t0
+            await self._progress(cycle_id, STEP_EVALUATE, total, total)
+            t0 = time.perf_counter()
+            if scara_at is not None:
+                # Clear the arms for the next load while the evaluation runs.
+                pending = asyncio.create_task(self._scara_to(SCARA_HOME), name="scara-home")
+            job_task = asyncio.ensure_future(
+                self._in_pool(
+                    job, raw, self.program, self._calibration, self.evaluate_options, *extra
+                )
+            )
+            done_at: list[float] = []
+            job_task.add_done_callback(lambda _: done_at.append(time.perf_counter()))
+            if pending is not None:
+                # Motion first: the evaluation runs in the pool meanwhile, and only what is
+                # left of it after the SCARA arrived counts as processing wait.
+                await clock.wait("motion", pending)
+                pending = None
+            result = await clock.wait("processing", job_task)
+            job_task = None
+            clock.steps[STEP_EVALUATE] = time.perf_counter() - t0
+            clock.steps["evaluation_s"] = done_at[0] - t0 if done_at else 0.0
+            evaluation: EvaluationResult = result[0] if isinstance(result, tuple) else result
+            outcome = CycleOutcome(
+                cycle_id, part_id, "done", evaluation.decision.decision, FaultCode.NONE, "",
+                evaluation, raw, clock.timings(),
+            )  # fmt: skip
+            return outcome, result
+        except BaseException as exc:
+            if isinstance(exc, asyncio.CancelledError):
+                task = asyncio.current_task()
+                if task is not None:
+                    task.uncancel()  # handled here: the stop below must be able to wait
+            for leftover in (pending, job_task):
+                if leftover is not None:
+                    leftover.cancel()
+                    await asyncio.gather(leftover, return_exceptions=True)
+            await self._stop_motion()
+            code, text = fault_from_exception(exc)
+            outcome = CycleOutcome(
+                cycle_id, part_id, "fault", None, code, text, None, raw, clock.timings()
+            )
+            if not isinstance(exc, Exception | asyncio.CancelledError):
+                raise  # KeyboardInterrupt, SystemExit
+            return outcome, None
+
+    async def _gantry_to(self, pose: GantryPose) -> GantryPosition:
+        return await _call(
+            "gantry",
+            self.gantry.move_to(
+                pose.x_mm, pose.y_mm, pose.z_mm, pose.r_deg, timeout_s=self.move_timeout_s
+            ),
+        )
+
+    async def _scara_to(self, pose: str) -> None:
+        await _call("scara", self.scara.move_to_pose(pose, timeout_s=self.move_timeout_s))
+
+    @staticmethod
+    def _check_safety(estop: bool, door_closed: bool) -> None:
+        if estop:
+            raise DeviceCallError("gantry", EmergencyStop("emergency stop circuit open"))
+        if not door_closed:
+            raise DeviceCallError("gantry", InterlockOpen("cell door open"))
+
+    async def _check_interlocks(self) -> None:
+        """Statuses of all three devices; an open interlock or any fault raises (tagged)."""
+        t = self.status_timeout_s
+        g = await _call("gantry", self.gantry.status(timeout_s=t))
+        self._check_safety(g.estop, g.door_closed)
+        if g.fault or g.alarm_code:
+            raise DeviceCallError("gantry", DeviceFault(f"alarm {g.alarm_code}", code=g.alarm_code))
+        if not g.homed:
+            raise DeviceCallError("gantry", DeviceFault("axes not homed"))
+        s = await _call("scara", self.scara.status(timeout_s=t))
+        if s.fault or s.alarm_code:
+            raise DeviceCallError("scara", DeviceFault(f"alarm {s.alarm_code}", code=s.alarm_code))
+        if not s.homed:
+            raise DeviceCallError("scara", DeviceFault("axes not homed"))
+        head = await _call("laser", self.laser.status(timeout_s=t))
+        if head.error_code:
+            raise DeviceCallError(
+                "laser", DeviceFault(f"head error {head.error_code}", code=head.error_code)
+            )
+        if not head.laser_on:
+            await _call("laser", self.laser.laser(True, timeout_s=t))
+
+    async def _stop_motion(self) -> None:
+        """Stop gantry and SCARA together; best effort, each bounded by ``stop_timeout_s``."""
+        t = self.stop_timeout_s
+
+        async def stop(aw: Awaitable[None]) -> None:
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(t + 0.2):
+                    await aw
+
+        await asyncio.gather(
+            stop(self.gantry.stop(timeout_s=t)),
+            stop(self.scara.stop(timeout_s=t)),
+        )
+
+
+__all__ = [
+    "CycleOutcome",
+    "MeasureStep",
+    "ResetRefused",
+    "Sequencer",
+    "StepProgress",
+    "plan_steps",
+]

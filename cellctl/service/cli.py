@@ -1,0 +1,104 @@
+"""Parsers for ``cellctl serve`` and ``cellctl sim`` (registered in cellctl/cli.py COMMANDS)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+DEFAULT_SIM_DB = "cellctl-sim.sqlite"
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
+    return value
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"time scale must be a finite number > 0, got {text}")
+    return value
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from cellctl.errors import CellctlError
+    from cellctl.service.runner import main_serve
+
+    overrides = {} if args.port is None else {"port": args.port}
+    try:
+        return main_serve(args.config, **overrides)
+    except CellctlError as exc:
+        print(f"cellctl serve: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from cellctl.errors import CellctlError
+    from cellctl.service.runner import main_sim
+
+    try:
+        return main_sim(port=args.port, db=args.db, seed=args.seed, time_scale=args.time_scale)
+    except CellctlError as exc:
+        print(f"cellctl sim: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def add_serve_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``cellctl serve --config cell.toml [--port N]``."""
+    p = subparsers.add_parser(
+        "serve",
+        help="run the cell service on real hardware",
+        description="Run the cell service (REST API, HMI, metrics) against the real gantry "
+        "PLC, SCARA and laser head named in the config file. Settings: TOML file plus "
+        "CELLCTL_* environment variables; unsafe settings are refused.",
+    )
+    p.add_argument("--config", required=True, metavar="cell.toml", help="settings file")
+    p.add_argument("--port", type=_port, default=None, help="override the config's port")
+    p.set_defaults(handler=_cmd_serve)
+
+
+def add_sim_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``cellctl sim [--port 8000] [--db PATH] [--seed N] [--time-scale F]``."""
+    p = subparsers.add_parser(
+        "sim",
+        help="run the cell service on simulated hardware (quick start)",
+        description="Start the simulated cell hardware and the cell service connected to it "
+        "through the real drivers, on an embedded SQLite file, bound to 127.0.0.1. Tokens "
+        "sim-plc-token, sim-operator-token, sim-engineer-token; reads are open. The first "
+        "stdout line is JSON with the URL.",
+    )
+    p.add_argument("--port", type=_port, default=8000, help="HTTP port (0: any free; default 8000)")
+    p.add_argument(
+        "--db",
+        default=DEFAULT_SIM_DB,
+        metavar="PATH",
+        help=f"SQLite file (default {DEFAULT_SIM_DB})",
+    )
+    p.add_argument("--seed", type=_seed, default=0, metavar="N", help="world seed (default 0)")
+    p.add_argument(
+        "--time-scale",
+        type=_scale,
+        default=1.0,
+        metavar="F",
+        help="simulated motion runs F times faster than real time (default 1)",
+    )
+    p.set_defaults(handler=_cmd_sim)

@@ -1,0 +1,1 @@
+"""Thin routers of the REST API; state lives in ``request.app.state``."""

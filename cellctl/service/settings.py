@@ -1,0 +1,211 @@
+"""Settings of the cell service: a TOML file plus environment variables ``CELLCTL_*``.
+
+Precedence (highest first): explicit overrides (command line), environment (``CELLCTL_PORT``,
+nested with ``__``: ``CELLCTL_GANTRY__HOST``), the TOML file, the defaults here.
+
+:func:`load_settings` refuses unsafe combinations with a :class:`SettingsError` naming the
+setting: binding beyond loopback without tokens, and outside simulation any ``sim-`` token or a
+token shorter than :data:`MIN_TOKEN_LENGTH` characters. Tokens are :class:`~pydantic.SecretStr`
+so they never appear in a repr or a log line.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, SecretStr, ValidationError, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+from cellctl.errors import CellctlError
+
+MIN_TOKEN_LENGTH = 24
+RoleName = Literal["plc", "operator", "engineer"]
+
+
+class SettingsError(CellctlError, ValueError):
+    """Settings that cannot be loaded or are unsafe; the message names the setting."""
+
+
+class TokenEntry(BaseModel):
+    """One bearer token: who holds it (``name``, for the audit log) and its role."""
+
+    name: str = Field(min_length=1)
+    role: RoleName
+    token: SecretStr
+
+
+class ModbusEndpoint(BaseModel):
+    """A Modbus TCP controller (gantry PLC or SCARA)."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=502, ge=1, le=65535)
+    device_id: int = Field(default=1, ge=0, le=255)
+    request_timeout_s: float = Field(default=0.5, gt=0)
+
+
+class GantryEndpoint(ModbusEndpoint):
+    """The gantry PLC; soft limits in the PLC's readings (mm, deg), None = driver defaults."""
+
+    max_skew_mm: float = Field(default=0.5, gt=0)
+    soft_limits_x_mm: tuple[float, float] | None = None
+    soft_limits_y_mm: tuple[float, float] | None = None
+    soft_limits_z_mm: tuple[float, float] | None = None
+    soft_limits_r_deg: tuple[float, float] | None = None
+
+
+class ScaraEndpoint(ModbusEndpoint):
+    device_id: int = Field(default=2, ge=0, le=255)
+
+
+class LaserEndpoint(BaseModel):
+    """The laser head's serial port; ``latency_s`` per direction (FTDI default timer: 0.016)."""
+
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = Field(default=115200, gt=0)
+    latency_s: float = Field(default=0.002, ge=0)
+
+
+class CellSettings(BaseSettings):
+    """Every setting of ``cellctl serve`` / ``cellctl sim`` (deploy/cell.toml explains them)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="CELLCTL_", env_nested_delimiter="__", extra="forbid", toml_file=None
+    )
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    db_url: str = "sqlite:///cellctl.sqlite"
+    tokens: list[TokenEntry] = Field(default_factory=list)
+    open_reads: bool = False
+    simulation: bool = False
+    program: str = "front-chassis"
+    calibration: str | None = None
+    uncertain_policy: Literal["reject", "accept"] | None = None
+    evaluation_workers: int = Field(default=1, ge=0, le=8)
+    max_body_bytes: int = Field(default=16384, ge=256)
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    gantry: GantryEndpoint = Field(default_factory=GantryEndpoint)
+    scara: ScaraEndpoint = Field(default_factory=ScaraEndpoint)
+    laser: LaserEndpoint = Field(default_factory=LaserEndpoint)
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if settings_cls.model_config.get("toml_file"):
+            sources.append(TomlConfigSettingsSource(settings_cls))
+        return tuple(sources)
+
+    @model_validator(mode="after")
+    def _refuse_unsafe(self) -> CellSettings:
+        names = [t.name for t in self.tokens]
+        if len(set(names)) != len(names):
+            raise ValueError("tokens: every token needs its own name")
+        secrets = [t.token.get_secret_value() for t in self.tokens]
+        if len(set(secrets)) != len(secrets):
+            raise ValueError("tokens: two entries share one token value")
+        if not is_loopback(self.host) and not self.tokens:
+            raise ValueError(
+                f"host {self.host!r} binds beyond loopback but no tokens are configured: "
+                "anyone on the network could trigger cycles; add [[tokens]] or bind 127.0.0.1"
+            )
+        if not self.simulation:
+            for t in self.tokens:
+                value = t.token.get_secret_value()
+                if value.startswith("sim-"):
+                    raise ValueError(
+                        f"tokens: {t.name!r} uses a simulation default token ('sim-...') "
+                        "outside simulation; generate one (e.g. `openssl rand -hex 24`)"
+                    )
+                if len(value) < MIN_TOKEN_LENGTH:
+                    raise ValueError(
+                        f"tokens: {t.name!r} is shorter than {MIN_TOKEN_LENGTH} characters"
+                    )
+        return self
+
+    def token_for_role(self, role: RoleName) -> str | None:
+        """The first token of ``role`` (for printing the simulation's tokens)."""
+        for t in self.tokens:
+            if t.role == role:
+                return t.token.get_secret_value()
+        return None
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and "localhost"."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: assume it reaches beyond loopback
+        return False
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "settings"
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        parts.append(f"{where}: {msg}")
+    return "; ".join(parts)
+
+
+def load_settings(config: str | Path | None = None, **overrides: Any) -> CellSettings:
+    """Settings from ``config`` (a TOML file; None: none), the environment and ``overrides``.
+
+    Raises :class:`SettingsError` for a missing/unreadable file, bad values or unsafe settings.
+    """
+    cls: type[CellSettings] = CellSettings
+    if config is not None:
+        path = Path(config)
+        if not path.is_file():
+            raise SettingsError(f"config file {str(path)!r} does not exist")
+        cls = type(
+            "CellSettingsFromFile",
+            (CellSettings,),
+            {
+                "model_config": SettingsConfigDict(
+                    **{**CellSettings.model_config, "toml_file": path}
+                )
+            },
+        )
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        where = f" in {config}" if config is not None else ""
+        raise SettingsError(f"unsafe or invalid settings{where}: {_describe(exc)}") from exc
+    except (OSError, ValueError) as exc:  # tomllib.TOMLDecodeError is a ValueError
+        raise SettingsError(f"cannot read settings {config}: {exc}") from exc
+
+
+SIM_TOKENS: tuple[tuple[str, RoleName, str], ...] = (
+    ("sim-plc", "plc", "sim-plc-token"),
+    ("sim-operator", "operator", "sim-operator-token"),
+    ("sim-engineer", "engineer", "sim-engineer-token"),
+)
+"""The fixed tokens of ``cellctl sim`` (printed at start; refused outside simulation)."""
+
+
+def sim_settings(**overrides: Any) -> CellSettings:
+    """The settings of ``cellctl sim``: simulation, open reads, the sim tokens, loopback."""
+    values: dict[str, Any] = {
+        "simulation": True,
+        "open_reads": True,
+        "tokens": [{"name": n, "role": r, "token": t} for n, r, t in SIM_TOKENS],
+        "db_url": "sqlite:///cellctl-sim.sqlite",
+    }
+    values.update(overrides)
+    return load_settings(None, **values)

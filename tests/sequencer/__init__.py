@@ -1,0 +1,1 @@
+"""Tests of cellctl.sequencer against the simulated cell through the real drivers."""

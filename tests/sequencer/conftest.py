@@ -1,0 +1,100 @@
+"""Fixtures for the sequencer tests: simulated hardware in a thread, the real drivers in the
+test's event loop, one shared process pool, and the leaked-task check of tests/drivers: a
+sequencer that leaves a move, a pre-positioning or a stop task behind is a bug."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import multiprocessing
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from cellctl.calibration.calfile import Calibration
+from cellctl.evaluation.program import PartProgram, load_program
+from drivers.gantry import ModbusGantry
+from drivers.laser_head import SerialLaserHead, SerialLaserSettings
+from drivers.modbus import ModbusTiming
+from drivers.scara import ModbusScara
+from drivers.sim.hardware import SimHardware
+from drivers.sim.world import World
+from tests.test_synthetic import _calibrate
+
+SEED = 3
+TIME_SCALE = 40.0
+# A short peer watchdog, so that a stopped PLC heartbeat shows within a fast cycle.
+TIMING = ModbusTiming(heartbeat_period_s=0.05, watchdog_s=0.3)
+
+
+@pytest.fixture(autouse=True)
+async def no_leaked_tasks() -> AsyncIterator[None]:
+    before = asyncio.all_tasks()
+    yield
+    me = asyncio.current_task()
+    leaked: set[asyncio.Task[object]] = set()
+    for _ in range(50):  # up to 0.5 s for tasks that are finishing their cancellation
+        leaked = {t for t in asyncio.all_tasks() - before if t is not me and not t.done()}
+        if not leaked:
+            return
+        await asyncio.sleep(0.01)
+    names = ", ".join(sorted(f"{t.get_name()}:{t.get_coro()!r}" for t in leaked))
+    pytest.fail(f"test leaked {len(leaked)} asyncio task(s): {names}")
+
+
+@pytest.fixture(scope="session")
+def pool() -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=1, mp_context=multiprocessing.get_context("forkserver")
+    ) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="session")
+def program() -> PartProgram:
+    return load_program("front-chassis")
+
+
+@pytest.fixture(scope="session")
+def calibration() -> Calibration:
+    """This world's gantry calibrated from five golden-sample placements (the world's own
+    readings, as tests/test_synthetic.py does): the compensation the cell would run with."""
+    return _calibrate(World(seed=SEED), np.random.default_rng([SEED, 5]))
+
+
+@pytest.fixture
+def hw() -> Iterator[SimHardware]:
+    with SimHardware(seed=SEED, time_scale=TIME_SCALE) as sim:
+        yield sim
+
+
+@dataclass
+class Drivers:
+    gantry: ModbusGantry
+    scara: ModbusScara
+    laser: SerialLaserHead
+
+
+@pytest.fixture
+async def drivers(hw: SimHardware) -> AsyncIterator[Drivers]:
+    ep = hw.endpoints()
+    d = Drivers(
+        ModbusGantry(
+            ep["plc"]["host"],
+            ep["plc"]["port"],
+            device_id=ep["plc"]["unit"],
+            soft_limits=hw.soft_limits,
+            timing=TIMING,
+        ),
+        ModbusScara(
+            ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"], timing=TIMING
+        ),
+        SerialLaserHead(SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])),
+    )
+    try:
+        yield d
+    finally:
+        for dev in (d.laser, d.scara, d.gantry):
+            await dev.close()

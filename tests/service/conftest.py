@@ -1,0 +1,85 @@
+"""Fixtures: the service app on the real simulated hardware (a thread), the real drivers and a
+temporary SQLite file; requests through httpx on the ASGI app (lifespan run here)."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi import FastAPI
+
+from cellctl.service.app import CellHardware, create_app
+from cellctl.service.settings import CellSettings, sim_settings
+from cellctl.service.sim_calibration import calibrate_sim_world
+from drivers.gantry import ModbusGantry
+from drivers.laser_head import SerialLaserHead, SerialLaserSettings
+from drivers.scara import ModbusScara
+from drivers.sim.hardware import SimHardware
+
+SEED = 5
+PLC = {"Authorization": "Bearer sim-plc-token"}
+OPERATOR = {"Authorization": "Bearer sim-operator-token"}
+ENGINEER = {"Authorization": "Bearer sim-engineer-token"}
+
+
+@pytest.fixture
+def sim() -> Iterator[SimHardware]:
+    with SimHardware(seed=SEED, time_scale=50) as hw:
+        yield hw
+
+
+def hardware_for(hw: SimHardware) -> CellHardware:
+    ep = hw.endpoints()
+    return CellHardware(
+        gantry=ModbusGantry(
+            ep["plc"]["host"], ep["plc"]["port"], device_id=ep["plc"]["unit"],
+            soft_limits=hw.soft_limits,
+        ),
+        scara=ModbusScara(
+            ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"]
+        ),
+        laser=SerialLaserHead(
+            SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])
+        ),
+        sim=hw,
+    )  # fmt: skip
+
+
+async def wait_status(
+    client: httpx.AsyncClient, predicate: Any, timeout_s: float = 20.0
+) -> dict[str, Any]:
+    """Poll /status as a PLC would until ``predicate(status)``."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while True:
+        status = (await client.get("/api/v1/status")).json()
+        if predicate(status):
+            return status
+        if loop.time() > end:
+            raise AssertionError(f"status never matched: {status}")
+        await asyncio.sleep(0.02)
+
+
+class Service:
+    def __init__(self, app: FastAPI, client: httpx.AsyncClient, settings: CellSettings):
+        self.app, self.client, self.settings = app, client, settings
+
+
+async def start_service(hw: SimHardware, db: Path, **overrides: Any) -> AsyncIterator[Service]:
+    settings = sim_settings(db_url=str(db), evaluation_workers=0, **overrides)
+    app = create_app(settings, hardware_for(hw), calibration=calibrate_sim_world(hw.world, SEED))
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://cell") as client:
+            yield Service(app, client, settings)
+
+
+@pytest.fixture
+async def service(sim: SimHardware, tmp_path: Path) -> AsyncIterator[Service]:
+    async for s in start_service(sim, tmp_path / "cell.sqlite"):
+        await wait_status(s.client, lambda st: st["ready"])
+        yield s

@@ -1,0 +1,53 @@
+"""The deployment files: the example cell.toml loads and explains every setting; the unit and
+the Dockerfile hold what the deployment relies on (restart policy, non-root, health check)."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from cellctl.service.settings import CellSettings, load_settings
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+
+
+def _fields(model: type[BaseModel], prefix: str = "") -> set[str]:
+    names = set()
+    for name, info in model.model_fields.items():
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel) and name != "tokens":
+            names |= _fields(sub, f"{prefix}{name}.")
+        else:
+            names.add(f"{prefix}{name}")
+    return names
+
+
+def test_example_config_loads_and_mentions_every_setting() -> None:
+    path = DEPLOY / "cell.example.toml"
+    settings = load_settings(path)
+    assert not settings.simulation and settings.tokens
+    text = path.read_text()
+    doc = tomllib.loads(text)
+    present = set()
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            present |= {f"{key}.{k}" for k in value}
+        else:
+            present.add(key)
+    commented = {
+        line.lstrip("# ").split("=")[0].strip()
+        for line in text.splitlines()
+        if line.startswith("# ") and "=" in line
+    }
+    missing = sorted(f for f in _fields(CellSettings) if f not in present and f not in commented)
+    assert missing == [], f"deploy/cell.example.toml does not explain: {missing}"
+
+
+def test_systemd_unit_and_dockerfile() -> None:
+    unit = (DEPLOY / "cellctl.service").read_text()
+    for needle in ("Restart=on-failure", "User=cellctl", "cellctl serve --config"):
+        assert needle in unit
+    docker = (DEPLOY / "Dockerfile").read_text()
+    assert "USER cellctl" in docker and "HEALTHCHECK" in docker and "/api/v1/health" in docker
