@@ -40,6 +40,13 @@ class DeviceFault(DriverError):
         self.code = code
 
 
+class NoFeatureError(DeviceFault):
+    """A sensor found no feature point within its measuring range (laser head ``MEAS?``
+    refused with code 11: nothing at the stand-off point, the part is missing or far off its
+    nominal place, the stripe is lost). Nothing is wrong with the device; measuring elsewhere
+    may succeed."""
+
+
 class AxisAlarm(DeviceFault):
     """An axis alarm raised by the motion controller."""
 

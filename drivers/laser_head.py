@@ -49,6 +49,7 @@ from drivers.errors import (
     DeviceFault,
     DriverError,
     LimitError,
+    NoFeatureError,
     NotConnectedError,
     ProtocolError,
 )
@@ -92,12 +93,6 @@ class LaserCommandTimeout(CommandTimeout):
     def __init__(self, message: str, *, executed: bool | None = None):
         super().__init__(message)
         self.executed = executed
-
-
-class NoFeatureError(DeviceFault):
-    """``MEAS?`` refused with code 11: the head found no feature point within its measuring
-    range (nothing at the stand-off point, the part is missing or far off its nominal place,
-    the stripe is lost). Nothing is wrong with the head; measuring elsewhere may succeed."""
 
 
 class LaserProtocolError(ProtocolError):

@@ -21,11 +21,11 @@ from drivers.errors import (
     HeartbeatLost,
     InterlockOpen,
     LimitError,
+    NoFeatureError,
     NotConnectedError,
     ProtocolError,
     SkewFault,
 )
-from drivers.laser_head import NoFeatureError
 
 Device = Literal["gantry", "scara", "laser"]
 
