@@ -16,7 +16,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable
+import uuid
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,13 +53,19 @@ class _Current:
     part_id: str
     started: float = field(default_factory=time.monotonic)
     cancel_requested: bool = False
+    job: bool = False  # a service job (golden cycle): no part result to commit
+
+
+#: A service job run on the sequencer task: awaited with "cancelled before it started".
+Job = Callable[[bool], Awaitable[None]]
 
 
 @dataclass(frozen=True)
 class _Command:
-    kind: str  # "cycle" | "reset"
+    kind: str  # "cycle" | "reset" | "job"
     cycle_id: str = ""
     part_id: str = ""
+    job: Job | None = None
 
 
 class CellController:
@@ -156,16 +163,7 @@ class CellController:
         async with self._lock:
             if idempotency_key is not None and idempotency_key in self._keys:
                 return self._keys[idempotency_key], False
-            status = self.status()
-            if not status["ready"]:
-                if self._current is not None:
-                    raise NotReady(f"busy: cycle {self._current.cycle_id} is running")
-                if status["fault_code"]:
-                    raise NotReady(
-                        f"not ready: state {status['state']}, fault {status['fault_code']} "
-                        f"({status['fault_text']}); reset first"
-                    )
-                raise NotReady(f"not ready: state {status['state']}")
+            self._check_ready()
             record = await asyncio.to_thread(
                 self.store.create_cycle,
                 part_id=part_id,
@@ -183,6 +181,46 @@ class CellController:
         self.hub.publish("cycle", {"cycle_id": record.cycle_id, "part_id": part_id})
         self._publish_status()
         return record.cycle_id, True
+
+    def _check_ready(self) -> None:
+        status = self.status()
+        if not status["ready"]:
+            if self._current is not None:
+                raise NotReady(f"busy: cycle {self._current.cycle_id} is running")
+            if status["fault_code"]:
+                raise NotReady(
+                    f"not ready: state {status['state']}, fault {status['fault_code']} "
+                    f"({status['fault_text']}); reset first"
+                )
+            raise NotReady(f"not ready: state {status['state']}")
+
+    async def submit_job(self, label: str, job: Job) -> str:
+        """Queue ``job`` (e.g. a golden-sample cycle) on the one sequencer task, exactly like a
+        cycle: NotReady when the cell cannot take it. Returns the job's id; while it runs,
+        /status shows it as the current cycle with ``part_id`` = ``label``. The sequencer's
+        ``on_outcome`` commits no part result for it (it is not a part)."""
+        async with self._lock:
+            self._check_ready()
+            job_id = str(uuid.uuid4())
+            self._current = _Current(job_id, label, job=True)
+            self._commands.put_nowait(_Command("job", job_id, label, job))
+        log.info("job accepted", cycle_id=job_id, label=label)
+        self._publish_status()
+        return job_id
+
+    async def activate_calibration(self, calibration: Any, provenance: dict[str, Any]) -> None:
+        """Make ``calibration`` the sequencer's active one and ``provenance`` the one recorded
+        with every later cycle. NotReady while a cycle or command is under way, so that no
+        accepted cycle records one calibration and is evaluated with another."""
+        async with self._lock:
+            if self._current is not None or self._resetting or not self._commands.empty():
+                raise NotReady("busy: a cycle or a reset is under way")
+            try:
+                self.sequencer.activate_calibration(calibration)
+            except Exception as exc:  # IllegalTransition: homing
+                raise NotReady(f"not now: {exc}") from None
+            self.provenance = provenance
+        log.info("calibration activated", calibration=getattr(calibration, "name", None))
 
     async def request_reset(self) -> None:
         """Queue a reset of the cell (NotReady while a cycle runs or a command is queued)."""
@@ -245,6 +283,8 @@ class CellController:
             command = await self._commands.get()
             if command.kind == "reset":
                 await self._do_reset()
+            elif command.kind == "job":
+                await self._do_job(command)
             else:
                 await self._do_cycle(command)
             self._publish_status()
@@ -260,6 +300,16 @@ class CellController:
             log.warning("reset failed", error=str(exc))
         finally:
             self._resetting = False
+
+    async def _do_job(self, command: _Command) -> None:
+        cur = self._current
+        assert cur is not None and cur.cycle_id == command.cycle_id and command.job is not None
+        try:
+            await command.job(cur.cancel_requested)
+        except Exception:  # the job records its own failure; never kill the sequencer task
+            log.exception("job failed", cycle_id=cur.cycle_id, label=cur.part_id)
+        finally:
+            self._current = None
 
     async def _do_cycle(self, command: _Command) -> None:
         cur = self._current
@@ -293,7 +343,11 @@ class CellController:
     async def on_outcome(self, outcome: Any) -> None:
         """The sequencer's ``on_outcome``: commits the result while the cell is still
         ``running`` (so nothing reports ready before the result is stored). A
-        PersistenceError propagates: the sequencer then ends the cycle in fault."""
+        PersistenceError propagates: the sequencer then ends the cycle in fault. A service
+        job (golden cycle) has no part result: nothing is committed for it."""
+        cur = self._current
+        if cur is not None and cur.job and cur.cycle_id == outcome.cycle_id:
+            return
         args = self._outcome_args(outcome)
         self._committed = await asyncio.to_thread(self.store.finish_cycle, outcome.cycle_id, **args)
 
