@@ -7,7 +7,7 @@ scatter and sensor noise, each evaluated with the calibration (the program's def
 
 Truth: the true part points put through a least-squares best fit of P1..P4 onto design (scipy's
 ``Rotation.align_vectors``, not cellctl's Kabsch) and the lower-arm construction written out
-here independently, i.e. the deviations an error-free measurement would report.
+in tests/support/truth.py independently, i.e. the deviations an error-free measurement would report.
 
 Claims checked, over 200 parts x 16 characteristics (P5/P6 z is exact by construction):
 - the error of the reported deviation lies within 3 u (u = U / k) for >= 99 % of them and
@@ -19,77 +19,24 @@ Several worlds, because one world's calibration error is shared by all its parts
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
-from cellctl.calibration.calfile import Calibration, calibration_from_result
-from cellctl.calibration.golden import Placement, calibrate_gantry
+from cellctl.calibration.calfile import Calibration
 from cellctl.evaluation.evaluate import evaluate_part
 from cellctl.evaluation.program import load_program
-from drivers.sim.world import ARM_PLANE_Z_MM, DESIGN_POINTS_MM, Load, VirtualPart, World
-from drivers.sim.world import Placement as WorldPlacement
+from drivers.sim.world import VirtualPart, World
+from tests.support.truth import FloatArray, calibrate_world, true_deviations
 
 WORLDS = 8
 PARTS_PER_WORLD = 25
 SENSOR_NOISE_MM = 0.01
-FLANGES = ("P1", "P2", "P3", "P4")
-ARMS = ("P5", "P6")
-# Golden-sample placements on the bed: shift (mm) and turn about z (deg) from the fixture.
-GOLDEN_PLACEMENTS = ((0, 0, 0), (250, 150, 8), (-250, -150, -8), (200, -200, 15), (-150, 250, -15))
-
-FloatArray = NDArray[np.float64]
-
-
-def _circle_plane_crossing(
-    p1: FloatArray, p2: FloatArray, p3: FloatArray, z0: float, nominal: FloatArray
-) -> FloatArray:
-    """Circle through three points (centre from three linear equations) cut by z = z0, written
-    as r (cos t u + sin t v) with rho cos(t - phi) = z0 - c_z; the crossing nearest nominal."""
-    n = np.cross(p2 - p1, p3 - p1)
-    n /= np.linalg.norm(n)
-    a = np.array([n, p2 - p1, p3 - p1])
-    b = np.array([n @ p1, (p2 @ p2 - p1 @ p1) / 2, (p3 @ p3 - p1 @ p1) / 2])
-    c = np.linalg.solve(a, b)
-    r = float(np.linalg.norm(p1 - c))
-    u = (p1 - c) / r
-    v = np.cross(n, u)
-    phi = np.arctan2(r * v[2], r * u[2])
-    delta = np.arccos((z0 - c[2]) / np.hypot(r * u[2], r * v[2]))
-    candidates = [c + r * (np.cos(t) * u + np.sin(t) * v) for t in (phi + delta, phi - delta)]
-    return min(candidates, key=lambda q: float(np.linalg.norm(q - nominal)))
 
 
 def _true_deviations(part: VirtualPart) -> FloatArray:
-    truth = part.true_points_part_mm()
-    measured = np.array([truth[k] for k in FLANGES])
-    design = np.array([DESIGN_POINTS_MM[k] for k in FLANGES])
-    m_bar, d_bar = measured.mean(0), design.mean(0)
-    rotation, _ = Rotation.align_vectors(design - d_bar, measured - m_bar)
-
-    def to_design(p: FloatArray) -> FloatArray:
-        return np.asarray(rotation.apply(p - m_bar) + d_bar)
-
-    out = [to_design(truth[k]) - DESIGN_POINTS_MM[k] for k in FLANGES]
-    for arm in ARMS:
-        nominal = np.array(DESIGN_POINTS_MM[arm])
-        p1, p2, p3 = (to_design(truth[f"{arm}.{i}"]) for i in (1, 2, 3))
-        out.append(_circle_plane_crossing(p1, p2, p3, ARM_PLANE_Z_MM, nominal) - nominal)
-    return np.array(out)
+    return true_deviations(part.true_points_part_mm())
 
 
 def _calibrate(world: World, rng: np.random.Generator) -> Calibration:
-    nominal = WorldPlacement.nominal_fixture()
-    placements = []
-    for dx, dy, rz in GOLDEN_PLACEMENTS:
-        where = WorldPlacement(
-            Rotation.from_euler("z", rz, degrees=True) * nominal.rotation,
-            nominal.translation_mm + np.array([dx, dy, 0.0]),
-        )
-        raw = world.raw_measurements(Load(world.golden, where), rng)
-        placements.append(Placement.from_points(raw, world.golden.reference_mm()))
-    result = calibrate_gantry(placements, sensor_noise_mm=SENSOR_NOISE_MM)
-    assert result.rms_after_mm < 3 * SENSOR_NOISE_MM < result.rms_before_mm
-    return calibration_from_result(result, f"world-{world.seed}", {"test": "synthetic"})
+    return calibrate_world(world, rng, SENSOR_NOISE_MM)
 
 
 def test_compensated_deviations_match_the_truth_and_u_covers_the_error() -> None:

@@ -30,6 +30,7 @@ from cellctl.service.auth import TokenTable
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
 from cellctl.service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
+from cellctl.service.routers import calibration as calibration_routes
 from cellctl.service.routers import cycles, events, health, results, status
 from cellctl.service.settings import CellSettings
 from drivers.base import Gantry, LaserHead, Scara
@@ -253,6 +254,7 @@ def create_app(
     app.state.settings = settings
     app.state.tokens = TokenTable(settings.tokens)
     app.state.metrics = ServiceMetrics()
+    app.state.golden_runs = calibration_routes.GoldenRuns()
 
     @app.middleware("http")
     async def security_headers(
@@ -268,7 +270,7 @@ def create_app(
 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
-    for module in (health, status, cycles, results, events):
+    for module in (health, status, cycles, results, events, calibration_routes):
         app.include_router(module.router, prefix=API_PREFIX)
     if settings.simulation:
         from cellctl.service import sim_routes

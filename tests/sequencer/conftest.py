@@ -4,7 +4,6 @@ sequencer that leaves a move, a pre-positioning or a stop task behind is a bug."
 
 from __future__ import annotations
 
-import asyncio
 import concurrent.futures
 import multiprocessing
 from collections.abc import AsyncIterator, Iterator
@@ -21,27 +20,15 @@ from drivers.modbus import ModbusTiming
 from drivers.scara import ModbusScara
 from drivers.sim.hardware import SimHardware
 from drivers.sim.world import World
-from tests.test_synthetic import _calibrate
+from tests.support.leaks import no_leaked_tasks
+from tests.support.truth import calibrate_world
+
+__all__ = ["no_leaked_tasks"]
 
 SEED = 3
 TIME_SCALE = 40.0
 # A short peer watchdog, so that a stopped PLC heartbeat shows within a fast cycle.
 TIMING = ModbusTiming(heartbeat_period_s=0.05, watchdog_s=0.3)
-
-
-@pytest.fixture(autouse=True)
-async def no_leaked_tasks() -> AsyncIterator[None]:
-    before = asyncio.all_tasks()
-    yield
-    me = asyncio.current_task()
-    leaked: set[asyncio.Task[object]] = set()
-    for _ in range(50):  # up to 0.5 s for tasks that are finishing their cancellation
-        leaked = {t for t in asyncio.all_tasks() - before if t is not me and not t.done()}
-        if not leaked:
-            return
-        await asyncio.sleep(0.01)
-    names = ", ".join(sorted(f"{t.get_name()}:{t.get_coro()!r}" for t in leaked))
-    pytest.fail(f"test leaked {len(leaked)} asyncio task(s): {names}")
 
 
 @pytest.fixture(scope="session")
@@ -61,7 +48,7 @@ def program() -> PartProgram:
 def calibration() -> Calibration:
     """This world's gantry calibrated from five golden-sample placements (the world's own
     readings, as tests/test_synthetic.py does): the compensation the cell would run with."""
-    return _calibrate(World(seed=SEED), np.random.default_rng([SEED, 5]))
+    return calibrate_world(World(seed=SEED), np.random.default_rng([SEED, 5]))
 
 
 @pytest.fixture
