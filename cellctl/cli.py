@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from cellctl import __version__
 from cellctl.errors import CellctlError
 from cellctl.persistence.cli import add_results_parser
+from cellctl.service.bench_status import add_bench_status_parser
 from cellctl.service.cli import add_serve_parser, add_sim_parser
 from cellctl.vision.stripe_cli import add_bench_stripe_parser, add_stripe_parser
 
@@ -749,7 +750,11 @@ def _build_sim_hardware(sub: argparse._SubParsersAction[argparse.ArgumentParser]
 
 # --------------------------------------------------------------------------- parser, main
 
-BENCH_COMMANDS: list[Builder] = [_build_bench_evaluate, add_bench_stripe_parser]
+BENCH_COMMANDS: list[Builder] = [
+    _build_bench_evaluate,
+    add_bench_stripe_parser,
+    add_bench_status_parser,
+]
 COMMANDS: list[Builder] = [
     _build_evaluate,
     _build_calibrate,

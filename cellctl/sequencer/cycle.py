@@ -604,24 +604,17 @@ class Sequencer:
                 if pending is not None and pending.done():
                     pending.result()  # a pre-positioning that failed ends the cycle now
                 t0 = time.perf_counter()
-                moves: list[Awaitable[Any]] = [self._gantry_to(step.gantry)]
+                scara_moves: list[Awaitable[Any]] = []
                 if step.scara_pose is not None:
                     if pending is not None and scara_at == step.scara_pose:
-                        moves.append(pending)
+                        scara_moves.append(pending)
                     else:
                         if pending is not None:
                             await clock.wait("motion", pending)
-                        moves.append(self._scara_to(step.scara_pose))
+                        scara_moves.append(self._scara_to(step.scara_pose))
                         scara_at = step.scara_pose
                     pending = None
-                results = await clock.wait("motion", self._together(moves))
-                position: GantryPosition = results[0]
-                vector = await clock.wait(
-                    "sensor",
-                    _call("laser", self.laser.measure_point(timeout_s=self.measure_timeout_s)),
-                )
-                x, y, z = _check_vector(step.id, vector)
-                raw[step.id] = [position.x_mm + x, position.y_mm + y, position.z_mm + z]
+                raw[step.id] = await self._measure_step(step, scara_moves, clock)
                 clock.steps[step.id] = time.perf_counter() - t0
             await self._progress(cycle_id, STEP_EVALUATE, total, total)
             t0 = time.perf_counter()
@@ -667,6 +660,25 @@ class Sequencer:
             if not isinstance(exc, Exception | asyncio.CancelledError):
                 raise  # KeyboardInterrupt, SystemExit
             return outcome, None
+
+    async def _measure_step(
+        self, step: MeasureStep, scara_moves: Sequence[Awaitable[Any]], clock: _Clock
+    ) -> list[float]:
+        """One step's raw reading [x, y, z] (cell/readings frame, mm). A hook for other
+        measuring methods (``cellctl.sequencer.sweep``): ``scara_moves`` (the SCARA move this
+        step needs, possibly already running, or none) must be awaited with the step's first
+        gantry move; waits are accounted on ``clock``. The point cycle: gantry to the pose,
+        ``laser.measure_point()``, raw = axis readings + sensor vector."""
+        results = await clock.wait(
+            "motion", self._together([self._gantry_to(step.gantry), *scara_moves])
+        )
+        position: GantryPosition = results[0]
+        vector = await clock.wait(
+            "sensor",
+            _call("laser", self.laser.measure_point(timeout_s=self.measure_timeout_s)),
+        )
+        x, y, z = _check_vector(step.id, vector)
+        return [position.x_mm + x, position.y_mm + y, position.z_mm + z]
 
     async def _gantry_to(self, pose: GantryPose) -> GantryPosition:
         return await _call(

@@ -25,7 +25,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from cellctl import __version__
 from cellctl.calibration.calfile import Calibration, load_calibration
 from cellctl.evaluation.program import load_program
-from cellctl.persistence import ResultStore, make_engine, make_provenance, upgrade
+from cellctl.persistence.db import make_engine, upgrade
+from cellctl.persistence.store import ResultStore, make_provenance
 from cellctl.service.auth import TokenTable
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub

@@ -23,7 +23,8 @@ from typing import Any
 
 import structlog
 
-from cellctl.persistence import CycleRecord, PersistenceError, ResultStore
+from cellctl.persistence.errors import PersistenceError
+from cellctl.persistence.store import CycleRecord, ResultStore
 from cellctl.sequencer.faults import FaultCode, ResetRefused, fault_from_exception
 from cellctl.sequencer.state import CellState
 from cellctl.service.events import EventHub

@@ -9,6 +9,7 @@ public simulation tokens); ``serve`` never prints or logs a token.
 
 from __future__ import annotations
 
+import gc
 import importlib.util
 import json
 import logging
@@ -82,9 +83,25 @@ def serve(settings: CellSettings, hardware: CellHardware | None, **app_kwargs: A
     app = create_app(settings, hardware, **app_kwargs)
     sock = _bind(settings.host, settings.port)
     server = uvicorn.Server(_uvicorn_config(app, settings))
+    _quiet_garbage_collector()
     _announce(sock, {"simulation": settings.simulation})
     server.run(sockets=[sock])
     return 0 if server.started else 1
+
+
+def _quiet_garbage_collector() -> None:
+    """Keep the cyclic garbage collector from stalling requests.
+
+    Measured with ``cellctl bench status`` (docs/benchmarks.md): full collections walking every
+    object of the imported stack (numpy, scipy, SQLAlchemy, FastAPI ...) stalled the event
+    loop for tens of milliseconds, which made the p99 of /status ~100 ms under load. After
+    start-up everything alive is moved to the permanent generation (``gc.freeze``), so later
+    collections only walk what the service allocates, and the young generation is collected
+    less often. Reference counting still frees almost everything at once; only cycles wait.
+    """
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 100)
 
 
 def main_serve(config: str | Path, **overrides: Any) -> int:

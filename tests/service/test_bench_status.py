@@ -113,9 +113,30 @@ def test_no_sim_process_outlives_the_bench() -> None:
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert report["wrk"] is None
-    # The sim led its own process group: neither it nor any of its workers may be left.
-    with pytest.raises(ProcessLookupError):
-        os.killpg(report["sim_pid"], 0)
+    # The sim led its own process group: neither it nor any of its workers may still run
+    # (killed workers may linger a moment as zombies until init reaps them: state Z).
+    alive = [
+        (pid, state)
+        for pid, state, pgid in _processes()
+        if pgid == report["sim_pid"] and state != "Z"
+    ]
+    assert alive == []
+
+
+def _processes() -> list[tuple[int, str, int]]:
+    """(pid, state, process group) of every process, from /proc/PID/stat."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:  # ended meanwhile
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()  # after "(comm)": state ppid pgrp ...
+        out.append((int(entry), fields[0], int(fields[2])))
+    return out
 
 
 def test_parse_wrk_converts_units_and_counts_errors() -> None:

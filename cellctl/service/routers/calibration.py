@@ -25,8 +25,7 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, sta
 from pydantic import BaseModel, ConfigDict, Field
 
 from cellctl.calibration.calfile import Calibration, document_checksum
-from cellctl.persistence import ResultStore, make_provenance
-from cellctl.persistence.store import iso_utc, utc_now
+from cellctl.persistence.store import ResultStore, iso_utc, make_provenance, utc_now
 from cellctl.sequencer.faults import FaultCode, fault_from_exception
 from cellctl.sequencer.golden import (
     DEFAULT_DRIFT_LIMIT_MM,

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from cellctl.persistence import ResultStore
+from cellctl.persistence.store import ResultStore
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
 

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, HTTPException, Path, Query, status
 from fastapi.responses import PlainTextResponse
 
-from cellctl.persistence import cycle_csv
+from cellctl.persistence.store import cycle_csv
 from cellctl.service.auth import Reader
 from cellctl.service.routers.deps import Store
 

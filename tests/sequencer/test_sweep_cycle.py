@@ -1,0 +1,208 @@
+"""Sweep cycles: the real drivers and SimHardware's camera, stripe frames -> features -> decision,
+compared with the simulator's truth (tests/support/truth.py, independent of cellctl).
+
+The sensor model is obtained the honest way, once per session: ``sensor_cal`` runs the three
+calibration procedures of ``cellctl.vision.sensor_calibration`` (chessboard intrinsics, laser
+plane from plate poses, hand-eye mount from a reference sphere) on frames that
+``drivers.sim.targets`` renders with the SimHardware head's true optics; no truth value enters
+the model.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import multiprocessing
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cellctl.calibration.calfile import Calibration
+from cellctl.evaluation.program import PartProgram
+from cellctl.sequencer import FaultCode
+from cellctl.sequencer.sweep import SweepSequencer
+from cellctl.vision.features import StripeScan
+from cellctl.vision.sensor_calibration import (
+    BoardSpec,
+    SensorCalibration,
+    calibrate_hand_eye,
+    calibrate_intrinsics,
+    calibrate_laser_plane,
+)
+from cellctl.vision.stripe import StripeResult, extract_stripe
+from drivers.sim.camera import SensorTruth
+from drivers.sim.hardware import SimHardware
+from drivers.sim.targets import (
+    Chessboard,
+    chessboard_views,
+    plate_poses,
+    render_chessboard,
+    render_plate_stripe,
+    render_sphere_stripe,
+)
+from tests.sequencer.conftest import SEED, TIME_SCALE, Drivers
+from tests.sequencer.truth import true_deviations
+
+AGREEMENT_MM = 0.05
+SPHERE_CENTRE = np.array([500.0, 600.0, 300.0])  # the reference ball (cell frame, mm)
+SPHERE_RADIUS = 12.7
+SPHERE_OFFSETS = [
+    (dx, dy, 2.0, r)
+    for dx in (-6.0, 0.0, 6.0)
+    for dy in (-7.0, -3.0, 0.0, 3.0, 7.0)
+    for r in (0.0, 90.0)
+]
+# A coarser plan than the defaults keeps a cycle short; still ~10 chords per hole.
+SWEEP = {"flange_step_mm": 2.0, "pad_half_span_mm": 12.0, "pad_step_mm": 4.0}
+
+
+def _sphere_scans(sensor: SensorTruth, rng: np.random.Generator) -> list[StripeScan]:
+    """Stripes on the reference ball on a bench (perfect axes) at gantry poses that put the
+    sensor origin at (dx, dy, dz) from the ball's top (sensor frame), R in deg."""
+    scans = []
+    for dx, dy, dz, r_deg in SPHERE_OFFSETS:
+        rz = Rotation.from_euler("z", r_deg, degrees=True)
+        q = SPHERE_CENTRE - rz.apply([dx, dy, -SPHERE_RADIUS + dz])
+        c_s = (
+            (rz * sensor.mount.rotation)
+            .inv()
+            .apply(SPHERE_CENTRE - q - rz.apply(sensor.mount.translation_mm))
+        )
+        img, _ = render_sphere_stripe(sensor, c_s, SPHERE_RADIUS, rng)
+        scans.append(StripeScan.from_stripe(extract_stripe(img), q, r_deg))
+    return scans
+
+
+@pytest.fixture(scope="session")
+def sensor_cal() -> SensorCalibration:
+    sensor = SimHardware(seed=SEED, time_scale=TIME_SCALE).sensor  # not started: optics only
+    board = Chessboard()
+    spec = BoardSpec(board.inner, board.square_mm)
+    rng = np.random.default_rng([SEED, 7])
+    frames = [
+        render_chessboard(sensor, board, v, rng) for v in chessboard_views(sensor, board, rng)
+    ]
+    intr = calibrate_intrinsics(frames, spec)
+    views: list[tuple[np.ndarray, StripeResult]] = []
+    for pose in plate_poses(sensor, board, heights_mm=(-20.0, 0.0, 20.0)):
+        stripe_img, _, _ = render_plate_stripe(sensor, pose, rng)
+        views.append((render_chessboard(sensor, board, pose, rng), extract_stripe(stripe_img)))
+    laser = calibrate_laser_plane(intr.intrinsics, views, spec)
+    hand_eye = calibrate_hand_eye(
+        intr.intrinsics,
+        laser.plane,
+        _sphere_scans(sensor, rng),
+        sphere_centre_mm=SPHERE_CENTRE,
+        sphere_radius_mm=SPHERE_RADIUS,
+    )
+    return SensorCalibration(intr, laser, hand_eye)
+
+
+@pytest.fixture(scope="module")
+def frame_pool() -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    # Two workers: a frame's extraction never queues behind the previous feature's fit.
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=2, mp_context=multiprocessing.get_context("forkserver")
+    ) as ex:
+        yield ex
+
+
+def _make(
+    hw: SimHardware,
+    d: Drivers,
+    program: PartProgram,
+    calibration: Calibration,
+    sensor: SensorCalibration,
+    pool: concurrent.futures.Executor,
+) -> SweepSequencer:
+    return SweepSequencer(
+        d.gantry,
+        d.scara,
+        d.laser,
+        hw.camera,
+        sensor=sensor,
+        program=program,
+        calibration=calibration,
+        executor=pool,
+        move_timeout_s=10.0,
+        **SWEEP,
+    )
+
+
+def _ids(program: PartProgram) -> Sequence[str]:
+    return [f.id for f in program.flange_features] + [
+        p.id for f in program.lower_arm_features for p in f.poses
+    ]
+
+
+@pytest.mark.timeout(120)
+async def test_sweep_cycle_agrees_with_the_truth(
+    hw: SimHardware,
+    drivers: Drivers,
+    program: PartProgram,
+    calibration: Calibration,
+    sensor_cal: SensorCalibration,
+    frame_pool: concurrent.futures.Executor,
+) -> None:
+    seq = _make(hw, drivers, program, calibration, sensor_cal, frame_pool)
+    try:
+        await seq.home()
+        hw.load_part(seed=11)
+        out = await seq.run_cycle("sweep-1", "part-11")
+    finally:
+        await seq.close()
+    assert out.state == "done", out.fault_text
+    assert out.evaluation is not None and out.decision == out.evaluation.decision.decision
+    assert sorted(out.raw_measurements) == sorted(_ids(program))
+    error = out.evaluation.deviations_mm - true_deviations(hw.truth().part_mm)
+    t = out.timings
+    print(f"\nsweep cycle: max |deviation error| {np.abs(error).max():.4f} mm")
+    print(json.dumps({k: round(v, 4) for k, v in t.items()}))
+    assert np.abs(error).max() <= AGREEMENT_MM, error
+    # raw sweep centres against the ideal raw readings of the truth (noise-free point readings)
+    raw_truth = hw.truth().raw_mm
+    raw_err = np.array([np.subtract(out.raw_measurements[k], raw_truth[k]) for k in raw_truth])
+    assert np.abs(raw_err).max() < 0.1, raw_err
+    n_frames = sum(len(seq.sweep_poses(s)) for s in seq.steps)
+    assert t["frames"] == n_frames
+    assert all(k in t for k in _ids(program))
+    # the frame work really ran beside the motion: most of it is not waited for
+    assert t["frame_processing_s"] > 0
+    assert t["processing_overlapped_s"] > 0.5 * t["frame_processing_s"]
+    assert t["motion_s"] + t["sensor_s"] + t["processing_s"] + t["overhead_s"] == pytest.approx(
+        t["total_s"]
+    )
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("fault", "code"),
+    [("no_stripe", FaultCode.NO_FEATURE), ("saturated", FaultCode.INVALID_MEASUREMENT)],
+)
+async def test_frame_fault_ends_in_fault_without_decision(
+    hw: SimHardware,
+    drivers: Drivers,
+    program: PartProgram,
+    calibration: Calibration,
+    sensor_cal: SensorCalibration,
+    frame_pool: concurrent.futures.Executor,
+    fault: str,
+    code: FaultCode,
+) -> None:
+    seq = _make(hw, drivers, program, calibration, sensor_cal, frame_pool)
+    try:
+        await seq.home()
+        hw.faults.inject(fault)
+        out = await seq.run_cycle(f"sweep-{fault}", "part")
+        assert out.state == "fault" and out.decision is None and out.evaluation is None
+        assert out.fault_code == code, out.fault_text
+        first = program.flange_features[0].id
+        assert first in out.fault_text and out.raw_measurements == {}
+        hw.faults.clear([fault])
+        await seq.reset()
+        again = await seq.run_cycle(f"sweep-{fault}-2", "part")
+        assert again.state == "done", again.fault_text
+    finally:
+        await seq.close()
