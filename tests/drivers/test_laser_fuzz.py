@@ -122,10 +122,45 @@ def dirty_streams(draw: st.DrawFn, frames: st.SearchStrategy[bytes]) -> tuple[by
         frame = draw(frames)
         damaged = frame if draw(st.booleans()) else draw(corrupted(frame))
         stream += damaged
-        if damaged == frame:  # e.g. a bit flipped twice
+        # Still intact when the damage left the whole frame in one piece: a bit flipped twice,
+        # or bytes added before its start character or after its CR LF (the receiver resyncs on
+        # the start character, so "!" + frame is garbage followed by a good frame).
+        if frame in damaged:
             intact.append(frame)
     stream += draw(st.binary(max_size=20))
     return bytes(stream), intact
+
+
+def _crc_bitwise(body: bytes) -> int:
+    """CRC-16/CCITT-FALSE written out bit by bit (independent of drivers.laser_protocol)."""
+    crc = 0xFFFF
+    for byte in body:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def _only_intact_or_collisions(accepted: list[bytes], intact: list[bytes], stream: bytes) -> None:
+    """Every frame sent intact is accepted, in order, and nothing else but a CRC-16 collision.
+
+    A damaged frame can turn into another well-formed frame whose CRC still matches (about one
+    corruption in 65,536): no 16-bit checksum can refuse that, so such a frame may be accepted,
+    but only if it stands verbatim in the stream and its CRC, recomputed here independently,
+    really matches. Anything else accepted would be a frame the parser invented or half-parsed.
+    """
+    rest = iter(accepted)
+    missing = [f for f in intact if not any(a == f for a in rest)]
+    assert missing == [], f"intact frames not accepted in order: {missing}"
+    extra = list(accepted)
+    for f in intact:
+        extra.remove(f)
+    for frame in extra:
+        assert frame in stream, f"accepted a frame that is not in the stream: {frame!r}"
+        body, _, tail = frame[1:].partition(b"*")
+        assert int(tail[:4], 16) == _crc_bitwise(body), (
+            f"accepted a frame with a bad CRC: {frame!r}"
+        )
 
 
 def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
@@ -175,8 +210,7 @@ def test_replies_in_garbage_only_intact_frames_accepted(
         for i in feed_all(ReplyParser(), chunked(stream, cuts))
         if isinstance(i, Reply)
     ]
-    # Nothing but frames sent intact is accepted, and all of them are, in order.
-    assert accepted == intact
+    _only_intact_or_collisions(accepted, intact, stream)
 
 
 @FUZZ
@@ -190,7 +224,7 @@ def test_requests_in_garbage_only_intact_frames_accepted(
         for i in feed_all(RequestParser(), chunked(stream, cuts))
         if isinstance(i, Request)
     ]
-    assert accepted == intact
+    _only_intact_or_collisions(accepted, intact, stream)
 
 
 @FUZZ
