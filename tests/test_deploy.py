@@ -3,12 +3,19 @@ the Dockerfile hold what the deployment relies on (restart policy, non-root, hea
 
 from __future__ import annotations
 
+import secrets
 import tomllib
 from pathlib import Path
 
+import pytest
 from pydantic import BaseModel
 
-from cellctl.service.settings import CellSettings, load_settings
+from cellctl.service.settings import (
+    PLACEHOLDER_TOKEN_MARK,
+    CellSettings,
+    SettingsError,
+    load_settings,
+)
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 
@@ -24,10 +31,26 @@ def _fields(model: type[BaseModel], prefix: str = "") -> set[str]:
     return names
 
 
-def test_example_config_loads_and_mentions_every_setting() -> None:
+def test_example_config_loads_once_its_tokens_are_replaced(tmp_path: Path) -> None:
     path = DEPLOY / "cell.example.toml"
-    settings = load_settings(path)
-    assert not settings.simulation and settings.tokens
+    text = path.read_text()
+    # Copied as is, the placeholder tokens are refused, naming the token.
+    with pytest.raises(SettingsError, match=r"line-plc.*placeholder"):
+        load_settings(path)
+    real = tmp_path / "cell.toml"
+    n = text.count(PLACEHOLDER_TOKEN_MARK)
+    assert n == 3
+    for _ in range(n):
+        start = text.index(PLACEHOLDER_TOKEN_MARK)
+        end = text.index('"', start)
+        text = text[:start] + secrets.token_hex(24) + text[end:]
+    real.write_text(text)
+    settings = load_settings(real)
+    assert not settings.simulation and len(settings.tokens) == 3
+
+
+def test_example_config_mentions_every_setting() -> None:
+    path = DEPLOY / "cell.example.toml"
     text = path.read_text()
     doc = tomllib.loads(text)
     present = set()

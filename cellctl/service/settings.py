@@ -26,6 +26,9 @@ from pydantic_settings import (
 from cellctl.errors import CellctlError
 
 MIN_TOKEN_LENGTH = 24
+PLACEHOLDER_TOKEN_MARK = "REPLACE-"
+"""Tokens of deploy/cell.example.toml start with this; a copied example is refused until they
+are replaced."""
 RoleName = Literal["plc", "operator", "engineer"]
 
 
@@ -129,6 +132,11 @@ class CellSettings(BaseSettings):
                     raise ValueError(
                         f"tokens: {t.name!r} uses a simulation default token ('sim-...') "
                         "outside simulation; generate one (e.g. `openssl rand -hex 24`)"
+                    )
+                if PLACEHOLDER_TOKEN_MARK in value:
+                    raise ValueError(
+                        f"tokens: {t.name!r} still holds the example's placeholder "
+                        f"({PLACEHOLDER_TOKEN_MARK}...): generate one (`openssl rand -hex 24`)"
                     )
                 if len(value) < MIN_TOKEN_LENGTH:
                     raise ValueError(
