@@ -1,10 +1,12 @@
 # PostgreSQL for the persistence tests (bash snippet for .ci/run; it exports
 # CELLCTL_TEST_POSTGRES_URL). Installs Debian's postgresql if missing, starts a throwaway cluster
-# in a temp dir as the "postgres" user (when run as root) on 127.0.0.1:${PGPORT:-5432}, creates
+# in a temp dir as the "postgres" user (when run as root) on 127.0.0.1:$PGPORT, creates
 # role cellctl (password cellctl) and database cellctl_test. fsync stays on (real commit latency).
 # The setup runs in a subshell with `set -euo pipefail`, so the caller's shell options are untouched
 # and any failure aborts the snippet with a non-zero status.
-PGPORT="${PGPORT:-5432}"
+# A free loopback port unless PGPORT is given: a cluster left over from an earlier run (or
+# Debian's own "main" cluster) may hold 5432.
+PGPORT="${PGPORT:-$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"
 CELLCTL_PG_DIR="$(mktemp -d /tmp/cellctl-pg.XXXXXX)"
 (
     set -euo pipefail
