@@ -128,9 +128,6 @@ def main_sim(
     """``cellctl sim``: the simulated cell (SimHardware in a thread) and the service connected
     to it through the real drivers, SQLite file ``db``, the sim tokens, open reads."""
     from cellctl.service.sim_calibration import calibrate_sim_world
-    from drivers.gantry import ModbusGantry
-    from drivers.laser_head import SerialLaserHead, SerialLaserSettings
-    from drivers.scara import ModbusScara
     from drivers.sim.hardware import SimHardware
 
     settings = sim_settings(host=host, port=port, db_url=str(db))
@@ -139,22 +136,8 @@ def main_sim(
     hw.start_in_thread()
     try:
         calibration = calibrate_sim_world(hw.world, seed)
-        ep = hw.endpoints()
-        hardware = CellHardware(
-            gantry=ModbusGantry(
-                ep["plc"]["host"],
-                ep["plc"]["port"],
-                device_id=ep["plc"]["unit"],
-                soft_limits=hw.soft_limits,
-            ),
-            scara=ModbusScara(
-                ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"]
-            ),
-            laser=SerialLaserHead(
-                SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])
-            ),
-            sim=hw,
-        )
+        real = hw.real_drivers()
+        hardware = CellHardware(gantry=real.gantry, scara=real.scara, laser=real.laser, sim=hw)
         tokens = {t.role: t.token.get_secret_value() for t in settings.tokens}
         print(
             f"cellctl sim: world seed {seed}, time scale {time_scale:g}, database {db}\n"

@@ -57,8 +57,10 @@ from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from drivers.base import Frame, GantryPosition
-from drivers.gantry import GANTRY_DEVICE_ID, SoftLimits
-from drivers.scara import SCARA_DEVICE_ID
+from drivers.gantry import GANTRY_DEVICE_ID, ModbusGantry, SoftLimits
+from drivers.laser_head import SerialLaserHead, SerialLaserSettings
+from drivers.modbus import ModbusTiming
+from drivers.scara import SCARA_DEVICE_ID, ModbusScara
 from drivers.sim.camera import RenderSettings, SensorTruth, SimCamera
 from drivers.sim.faults import FaultInjector
 from drivers.sim.gantry_truth import FloatArray
@@ -106,6 +108,20 @@ ARM_POSE_TOLERANCE: float = 0.01
 
 LASER_BAUD: int = 115200
 """The baud rate announced for the laser head's pty (a pty ignores it; the head's default)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RealDrivers:
+    """The real drivers of one simulated cell (:meth:`SimHardware.real_drivers`)."""
+
+    gantry: ModbusGantry
+    scara: ModbusScara
+    laser: SerialLaserHead
+
+    async def close(self) -> None:
+        """Close all three (each close may be repeated)."""
+        for dev in (self.laser, self.scara, self.gantry):
+            await dev.close()
 
 
 class SimHardwareError(Exception):
@@ -474,6 +490,28 @@ class SimHardware:
             "laser": {"port": self.laser.port_path, "baud": LASER_BAUD},
             "camera": "in-process",
         }
+
+    def real_drivers(self, *, timing: ModbusTiming | None = None) -> RealDrivers:
+        """The REAL drivers (not yet connected) at this hardware's endpoints: the gantry with
+        the cell's soft limits, the SCARA, the laser head on the pty. ``timing`` for both
+        Modbus drivers (None: their defaults)."""
+        ep = self.endpoints()
+        kw: dict[str, Any] = {} if timing is None else {"timing": timing}
+        return RealDrivers(
+            gantry=ModbusGantry(
+                ep["plc"]["host"],
+                ep["plc"]["port"],
+                device_id=ep["plc"]["unit"],
+                soft_limits=self.soft_limits,
+                **kw,
+            ),
+            scara=ModbusScara(
+                ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"], **kw
+            ),
+            laser=SerialLaserHead(
+                SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])
+            ),
+        )
 
     # -- time ----------------------------------------------------------------------------
 

@@ -12,7 +12,6 @@ import asyncio
 import csv
 import time
 from collections.abc import AsyncIterator, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +20,9 @@ from scipy.spatial.transform import Rotation
 
 from drivers.base import DEFAULT_TIMEOUT_S
 from drivers.errors import CommandTimeout, EmergencyStop
-from drivers.gantry import ModbusGantry
-from drivers.laser_head import NoFeatureError, SerialLaserHead, SerialLaserSettings
-from drivers.scara import ModbusScara
+from drivers.laser_head import NoFeatureError
 from drivers.sim.console import execute
-from drivers.sim.hardware import PROGRAM_POSES_MM, SimHardware, fit_fixture
+from drivers.sim.hardware import PROGRAM_POSES_MM, RealDrivers, SimHardware, fit_fixture
 from drivers.sim.motion import SimClock
 from drivers.sim.world import MEASURED_IDS, POSE_IDS, Placement, VirtualPart, World
 
@@ -41,26 +38,12 @@ def hw() -> Iterator[SimHardware]:
         yield sim
 
 
-@dataclass
-class Drivers:
-    gantry: ModbusGantry
-    scara: ModbusScara
-    laser: SerialLaserHead
+Drivers = RealDrivers
 
 
 @pytest.fixture
 async def drivers(hw: SimHardware) -> AsyncIterator[Drivers]:
-    ep = hw.endpoints()
-    d = Drivers(
-        ModbusGantry(
-            ep["plc"]["host"],
-            ep["plc"]["port"],
-            device_id=ep["plc"]["unit"],
-            soft_limits=hw.soft_limits,
-        ),
-        ModbusScara(ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"]),
-        SerialLaserHead(SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])),
-    )
+    d = hw.real_drivers()
     try:
         for dev in (d.gantry, d.scara, d.laser):
             await dev.connect(timeout_s=DEFAULT_TIMEOUT_S)
@@ -69,8 +52,7 @@ async def drivers(hw: SimHardware) -> AsyncIterator[Drivers]:
         await d.laser.laser(True)
         yield d
     finally:
-        for dev in (d.laser, d.scara, d.gantry):
-            await dev.close()
+        await d.close()
 
 
 def test_program_poses_are_the_papers_table4() -> None:

@@ -7,18 +7,14 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 from collections.abc import AsyncIterator, Iterator
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from cellctl.calibration.calfile import Calibration
 from cellctl.evaluation.program import PartProgram, load_program
-from drivers.gantry import ModbusGantry
-from drivers.laser_head import SerialLaserHead, SerialLaserSettings
 from drivers.modbus import ModbusTiming
-from drivers.scara import ModbusScara
-from drivers.sim.hardware import SimHardware
+from drivers.sim.hardware import RealDrivers, SimHardware
 from drivers.sim.world import World
 from tests.support.leaks import no_leaked_tasks
 from tests.support.truth import calibrate_world
@@ -57,31 +53,13 @@ def hw() -> Iterator[SimHardware]:
         yield sim
 
 
-@dataclass
-class Drivers:
-    gantry: ModbusGantry
-    scara: ModbusScara
-    laser: SerialLaserHead
+Drivers = RealDrivers
 
 
 @pytest.fixture
 async def drivers(hw: SimHardware) -> AsyncIterator[Drivers]:
-    ep = hw.endpoints()
-    d = Drivers(
-        ModbusGantry(
-            ep["plc"]["host"],
-            ep["plc"]["port"],
-            device_id=ep["plc"]["unit"],
-            soft_limits=hw.soft_limits,
-            timing=TIMING,
-        ),
-        ModbusScara(
-            ep["scara"]["host"], ep["scara"]["port"], device_id=ep["scara"]["unit"], timing=TIMING
-        ),
-        SerialLaserHead(SerialLaserSettings(ep["laser"]["port"], baudrate=ep["laser"]["baud"])),
-    )
+    d = hw.real_drivers(timing=TIMING)
     try:
         yield d
     finally:
-        for dev in (d.laser, d.scara, d.gantry):
-            await dev.close()
+        await d.close()
