@@ -1,10 +1,11 @@
 """Fixtures: the service app on the real simulated hardware (a thread), the real drivers and a
-temporary SQLite file; requests through httpx on the ASGI app (lifespan run here)."""
+temporary SQLite file (or, in test_postgres_service.py, the PostgreSQL test server); requests
+through httpx on the ASGI app (lifespan run here)."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncGenerator, AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,11 @@ class Service:
         self.app, self.client, self.settings = app, client, settings
 
 
-async def start_service(hw: SimHardware, db: Path, **overrides: Any) -> AsyncIterator[Service]:
+async def start_service(
+    hw: SimHardware, db: Path | str, **overrides: Any
+) -> AsyncGenerator[Service, None]:
+    """The app on ``hw`` with its lifespan running. ``db``: a SQLite file path or a database URL
+    (e.g. the PostgreSQL test server's)."""
     settings = sim_settings(db_url=str(db), evaluation_workers=0, **overrides)
     app = create_app(settings, hardware_for(hw), calibration=calibrate_sim_world(hw.world, SEED))
     async with app.router.lifespan_context(app):
