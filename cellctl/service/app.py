@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import resources
@@ -33,8 +33,9 @@ from cellctl.service.events import EventHub
 from cellctl.service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
 from cellctl.service.routers import calibration as calibration_routes
 from cellctl.service.routers import cycles, events, health, results, status
-from cellctl.service.settings import CellSettings
-from drivers.base import Gantry, LaserHead, Scara
+from cellctl.service.settings import CellSettings, SettingsError
+from cellctl.vision.sensor_calibration import SensorCalibration, sensor_calibration_of
+from drivers.base import Camera, Gantry, LaserHead, Scara
 
 log = structlog.get_logger("cellctl.service")
 
@@ -44,16 +45,24 @@ API_PREFIX = "/api/v1"
 @dataclass
 class CellHardware:
     """The hardware handles the service drives. ``sim``: the SimHardware behind them in
-    simulation (enables the /api/v1/sim routes), None on a real cell."""
+    simulation (enables the /api/v1/sim routes), None on a real cell. ``camera``: the laser
+    head's CCD, needed by ``measurement = "sweep"`` (None: point readings only)."""
 
     gantry: Gantry
     scara: Scara
     laser: LaserHead
     sim: Any = None
+    camera: Camera | None = None
 
 
 def hardware_from_settings(settings: CellSettings) -> CellHardware:
-    """The real drivers at the endpoints of ``settings``."""
+    """The real drivers at the endpoints of ``settings``. SettingsError for
+    ``measurement = "sweep"``: the real camera's connection has no setting yet."""
+    if settings.measurement == "sweep":
+        raise SettingsError(
+            'measurement = "sweep" needs the head\'s camera, but the real camera path is not '
+            'configured yet (no camera setting); use measurement = "point" on a real cell'
+        )
     from drivers.gantry import ModbusGantry, SoftLimits
     from drivers.laser_head import SerialLaserHead, SerialLaserSettings
     from drivers.modbus import ModbusTiming
@@ -89,9 +98,13 @@ def hardware_from_settings(settings: CellSettings) -> CellHardware:
     )
 
 
-def _make_executor(workers: int) -> Executor:
+SWEEP_WORKERS = 2
+"""Workers of the sweep cycle's pool: a frame's extraction never queues behind a feature fit."""
+
+
+def _make_executor(workers: int, threads: int = 1) -> Executor:
     if workers == 0:
-        return ThreadPoolExecutor(1, thread_name_prefix="evaluation")
+        return ThreadPoolExecutor(threads, thread_name_prefix="evaluation")
     # forkserver: the service process runs threads (SimHardware, to_thread); fork is unsafe
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver"))
 
@@ -160,10 +173,17 @@ def create_app(
     *,
     calibration: Calibration | None = None,
     sequencer_factory: Callable[..., Any] | None = None,
+    sensor: SensorCalibration | None = None,
+    sweep_plan: Mapping[str, float] | None = None,
 ) -> FastAPI:
     """The cell service. ``hardware`` None: the real drivers from ``settings``. ``calibration``
     None: ``settings.calibration`` (path or bundled name) or none. ``sequencer_factory``:
-    builds the sequencer (default :class:`cellctl.sequencer.Sequencer`)."""
+    builds the sequencer (default :class:`cellctl.sequencer.Sequencer`, or with
+    ``settings.measurement == "sweep"`` a :class:`~cellctl.sequencer.sweep.SweepSequencer` on
+    ``hardware.camera``). ``sensor``: the sweep cycle's sensor calibration (None: the active
+    calibration's ``"sensor"`` section). ``sweep_plan``: SweepSequencer's sweep-plan keywords
+    (mm: ``flange_step_mm``, ``pad_step_mm`` ...; None: its defaults). A sweep service without
+    a camera or a sensor calibration refuses to start with a SettingsError."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -176,13 +196,28 @@ def create_app(
             cal = load_calibration(settings.calibration)
         if cal is None:
             log.warning("no calibration: evaluating WITHOUT gantry compensation")
+        sweep = settings.measurement == "sweep"
+        sensor_cal = sensor
+        if sweep:
+            if hw.camera is None:
+                raise SettingsError('measurement = "sweep" but the hardware has no camera')
+            if sensor_cal is None and cal is not None:
+                sensor_cal = sensor_calibration_of(cal)
+            if sensor_cal is None:
+                raise SettingsError(
+                    'measurement = "sweep" needs a sensor calibration: the active calibration '
+                    "has no 'sensor' section and none was given"
+                )
         engine = make_engine(settings.db_url)
         await asyncio.to_thread(upgrade, engine)
         store = ResultStore(engine)
         aborted = await asyncio.to_thread(store.abort_running, "service restarted mid-cycle")
         if aborted:
             log.warning("interrupted cycles aborted", cycle_ids=aborted)
-        executor = _make_executor(settings.evaluation_workers)
+        workers = settings.evaluation_workers
+        if sweep:  # 0 stays "in threads", but two of them
+            workers = 0 if workers == 0 else max(workers, SWEEP_WORKERS)
+        executor = _make_executor(workers, threads=SWEEP_WORKERS if sweep else 1)
         hub = EventHub()
         metrics: ServiceMetrics = app.state.metrics
         holder: dict[str, CellController] = {}
@@ -194,17 +229,30 @@ def create_app(
         async def on_outcome(outcome: Any) -> None:
             await holder["c"].on_outcome(outcome)
 
-        factory = sequencer_factory or Sequencer
-        sequencer = factory(
-            hw.gantry,
-            hw.scara,
-            hw.laser,
-            program=program,
-            calibration=cal,
-            on_event=on_event,
-            on_outcome=on_outcome,
-            executor=executor,
-        )
+        common: dict[str, Any] = {
+            "program": program,
+            "calibration": cal,
+            "on_event": on_event,
+            "on_outcome": on_outcome,
+            "executor": executor,
+        }
+        if sequencer_factory is not None:
+            sequencer = sequencer_factory(hw.gantry, hw.scara, hw.laser, **common)
+        elif sweep:
+            from cellctl.sequencer.sweep import SweepSequencer
+
+            assert hw.camera is not None  # checked above
+            sequencer = SweepSequencer(
+                hw.gantry,
+                hw.scara,
+                hw.laser,
+                hw.camera,
+                sensor=sensor_cal,
+                **common,
+                **dict(sweep_plan or {}),
+            )
+        else:
+            sequencer = Sequencer(hw.gantry, hw.scara, hw.laser, **common)
 
         controller = CellController(
             store=store,
@@ -227,6 +275,7 @@ def create_app(
             program=program.name,
             calibration=None if cal is None else cal.name,
             simulation=settings.simulation,
+            measurement=settings.measurement,
         )
         try:
             yield
@@ -239,7 +288,10 @@ def create_app(
                     await task
             with contextlib.suppress(Exception):
                 await sequencer.close()
-            for dev in (hw.laser, hw.scara, hw.gantry):
+            devices: list[Any] = [hw.laser, hw.scara, hw.gantry]
+            if hw.camera is not None:
+                devices.insert(0, hw.camera)
+            for dev in devices:
                 with contextlib.suppress(Exception):
                     await dev.close()
             executor.shutdown(wait=False, cancel_futures=True)

@@ -56,7 +56,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from cellctl.service.runner import main_sim
 
     try:
-        return main_sim(port=args.port, db=args.db, seed=args.seed, time_scale=args.time_scale)
+        return main_sim(
+            port=args.port,
+            db=args.db,
+            seed=args.seed,
+            time_scale=args.time_scale,
+            measurement=args.measurement,
+        )
     except CellctlError as exc:
         print(f"cellctl sim: error: {exc}", file=sys.stderr)
         return 2
@@ -77,7 +83,8 @@ def add_serve_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPar
 
 
 def add_sim_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """``cellctl sim [--port 8000] [--db PATH] [--seed N] [--time-scale F]``."""
+    """``cellctl sim [--port 8000] [--db PATH] [--seed N] [--time-scale F]
+    [--measurement point|sweep]``."""
     p = subparsers.add_parser(
         "sim",
         help="run the cell service on simulated hardware (quick start)",
@@ -100,5 +107,13 @@ def add_sim_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParse
         default=1.0,
         metavar="F",
         help="simulated motion runs F times faster than real time (default 1)",
+    )
+    p.add_argument(
+        "--measurement",
+        choices=("point", "sweep"),
+        default="point",
+        help="point: the head's point readings; sweep: laser-stripe frames from the simulated "
+        "camera, with the head calibrated from rendered targets at start (~10 s) "
+        "(default point)",
     )
     p.set_defaults(handler=_cmd_sim)

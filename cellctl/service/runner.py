@@ -124,31 +124,45 @@ def main_sim(
     seed: int = 0,
     time_scale: float = 1.0,
     host: str = "127.0.0.1",
+    measurement: str = "point",
 ) -> int:
     """``cellctl sim``: the simulated cell (SimHardware in a thread) and the service connected
-    to it through the real drivers, SQLite file ``db``, the sim tokens, open reads."""
-    from cellctl.service.sim_calibration import calibrate_sim_world
+    to it through the real drivers, SQLite file ``db``, the sim tokens, open reads.
+    ``measurement`` "sweep": the simulated head is first calibrated from rendered targets
+    (:func:`~cellctl.service.sim_calibration.calibrate_sim_sensor`, ~10 s) and the cycle
+    sweeps with the in-process camera."""
+    from cellctl.service.sim_calibration import calibrate_sim_sensor, calibrate_sim_world
     from drivers.sim.hardware import SimHardware
 
-    settings = sim_settings(host=host, port=port, db_url=str(db))
+    settings = sim_settings(host=host, port=port, db_url=str(db), measurement=measurement)
     configure_logging(settings.log_level)
     hw = SimHardware(seed=seed, time_scale=time_scale)
     hw.start_in_thread()
     try:
         calibration = calibrate_sim_world(hw.world, seed)
+        sweep = settings.measurement == "sweep"
+        sensor = calibrate_sim_sensor(hw.sensor, seed) if sweep else None
         real = hw.real_drivers()
-        hardware = CellHardware(gantry=real.gantry, scara=real.scara, laser=real.laser, sim=hw)
+        hardware = CellHardware(
+            gantry=real.gantry,
+            scara=real.scara,
+            laser=real.laser,
+            sim=hw,
+            camera=hw.camera if sweep else None,
+        )
         tokens = {t.role: t.token.get_secret_value() for t in settings.tokens}
         print(
             f"cellctl sim: world seed {seed}, time scale {time_scale:g}, database {db}\n"
-            f"  calibration {calibration.name} (simulated golden sample)\n"
+            f"  calibration {calibration.name} (simulated golden sample)"
+            + (", sensor from rendered targets" if sweep else "")
+            + f"\n  measurement {settings.measurement}\n"
             f"  tokens: plc {tokens['plc']}  operator {tokens['operator']}  "
             f"engineer {tokens['engineer']}\n"
             "  reads are open; HMI at / , API docs at /docs",
             file=sys.stderr,
             flush=True,
         )
-        return serve(settings, hardware, calibration=calibration)
+        return serve(settings, hardware, calibration=calibration, sensor=sensor)
     finally:
         hw.stop_in_thread()
 

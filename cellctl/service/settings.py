@@ -92,6 +92,7 @@ class CellSettings(BaseSettings):
     calibration: str | None = None
     uncertain_policy: Literal["reject", "accept"] | None = None
     evaluation_workers: int = Field(default=1, ge=0, le=8)
+    measurement: Literal["point", "sweep"] = "point"
     max_body_bytes: int = Field(default=16384, ge=256)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     gantry: GantryEndpoint = Field(default_factory=GantryEndpoint)

@@ -1,11 +1,11 @@
 """Sweep cycles: the real drivers and SimHardware's camera, stripe frames -> features -> decision,
 compared with the simulator's truth (tests/support/truth.py, independent of cellctl).
 
-The sensor model is obtained the honest way, once per session: ``sensor_cal`` runs the three
-calibration procedures of ``cellctl.vision.sensor_calibration`` (chessboard intrinsics, laser
-plane from plate poses, hand-eye mount from a reference sphere) on frames that
-``drivers.sim.targets`` renders with the SimHardware head's true optics; no truth value enters
-the model.
+The sensor model is obtained the honest way, once per session: ``sensor_cal`` runs
+(:func:`cellctl.service.sim_calibration.calibrate_sim_sensor`) the three calibration procedures
+of ``cellctl.vision.sensor_calibration`` (chessboard intrinsics, laser plane from plate poses,
+hand-eye mount from a reference sphere) on frames that ``drivers.sim.targets`` renders with the
+SimHardware head's true optics; no truth value enters the model.
 """
 
 from __future__ import annotations
@@ -17,87 +17,26 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from cellctl.calibration.calfile import Calibration
 from cellctl.evaluation.program import PartProgram
 from cellctl.sequencer import FaultCode
 from cellctl.sequencer.sweep import SweepSequencer
-from cellctl.vision.features import StripeScan
-from cellctl.vision.sensor_calibration import (
-    BoardSpec,
-    SensorCalibration,
-    calibrate_hand_eye,
-    calibrate_intrinsics,
-    calibrate_laser_plane,
-)
-from cellctl.vision.stripe import StripeResult, extract_stripe
-from drivers.sim.camera import SensorTruth
+from cellctl.service.sim_calibration import calibrate_sim_sensor
+from cellctl.vision.sensor_calibration import SensorCalibration
 from drivers.sim.hardware import SimHardware
-from drivers.sim.targets import (
-    Chessboard,
-    chessboard_views,
-    plate_poses,
-    render_chessboard,
-    render_plate_stripe,
-    render_sphere_stripe,
-)
 from tests.sequencer.conftest import SEED, TIME_SCALE, Drivers
 from tests.sequencer.truth import true_deviations
 
 AGREEMENT_MM = 0.05
-SPHERE_CENTRE = np.array([500.0, 600.0, 300.0])  # the reference ball (cell frame, mm)
-SPHERE_RADIUS = 12.7
-SPHERE_OFFSETS = [
-    (dx, dy, 2.0, r)
-    for dx in (-6.0, 0.0, 6.0)
-    for dy in (-7.0, -3.0, 0.0, 3.0, 7.0)
-    for r in (0.0, 90.0)
-]
 # A coarser plan than the defaults keeps a cycle short; still ~10 chords per hole.
 SWEEP = {"flange_step_mm": 2.0, "pad_half_span_mm": 12.0, "pad_step_mm": 4.0}
-
-
-def _sphere_scans(sensor: SensorTruth, rng: np.random.Generator) -> list[StripeScan]:
-    """Stripes on the reference ball on a bench (perfect axes) at gantry poses that put the
-    sensor origin at (dx, dy, dz) from the ball's top (sensor frame), R in deg."""
-    scans = []
-    for dx, dy, dz, r_deg in SPHERE_OFFSETS:
-        rz = Rotation.from_euler("z", r_deg, degrees=True)
-        q = SPHERE_CENTRE - rz.apply([dx, dy, -SPHERE_RADIUS + dz])
-        c_s = (
-            (rz * sensor.mount.rotation)
-            .inv()
-            .apply(SPHERE_CENTRE - q - rz.apply(sensor.mount.translation_mm))
-        )
-        img, _ = render_sphere_stripe(sensor, c_s, SPHERE_RADIUS, rng)
-        scans.append(StripeScan.from_stripe(extract_stripe(img), q, r_deg))
-    return scans
 
 
 @pytest.fixture(scope="session")
 def sensor_cal() -> SensorCalibration:
     sensor = SimHardware(seed=SEED, time_scale=TIME_SCALE).sensor  # not started: optics only
-    board = Chessboard()
-    spec = BoardSpec(board.inner, board.square_mm)
-    rng = np.random.default_rng([SEED, 7])
-    frames = [
-        render_chessboard(sensor, board, v, rng) for v in chessboard_views(sensor, board, rng)
-    ]
-    intr = calibrate_intrinsics(frames, spec)
-    views: list[tuple[np.ndarray, StripeResult]] = []
-    for pose in plate_poses(sensor, board, heights_mm=(-20.0, 0.0, 20.0)):
-        stripe_img, _, _ = render_plate_stripe(sensor, pose, rng)
-        views.append((render_chessboard(sensor, board, pose, rng), extract_stripe(stripe_img)))
-    laser = calibrate_laser_plane(intr.intrinsics, views, spec)
-    hand_eye = calibrate_hand_eye(
-        intr.intrinsics,
-        laser.plane,
-        _sphere_scans(sensor, rng),
-        sphere_centre_mm=SPHERE_CENTRE,
-        sphere_radius_mm=SPHERE_RADIUS,
-    )
-    return SensorCalibration(intr, laser, hand_eye)
+    return calibrate_sim_sensor(sensor, SEED)
 
 
 @pytest.fixture(scope="module")
