@@ -216,9 +216,9 @@ async def test_fault_mid_cycle_then_reset_and_a_clean_cycle(client: httpx.AsyncC
 
 
 # Faults of the drivers issue that end a point cycle injected at P3, with their codes. Not here:
-# heartbeat_stop (the PLC watchdog needs 1 s; the rest of a cycle takes ~0.2 s at time scale 50),
-# laser_garbage (the driver's retries recover correct values), saturated (camera frames only;
-# the point cycle does not grab) - see the report.
+# heartbeat_stop (the PLC watchdog needs 1 s; the rest of a cycle takes ~0.2 s at time scale 50)
+# and saturated (camera frames: the sweep cycle) are in tests/service/test_faults_more.py;
+# laser_garbage is recovered by the driver's checksums and retries (no fault by design).
 MID_CYCLE_FAULTS = {
     "plc_disconnect": FaultCode.PLC_LINK_LOST,
     "plc_silent": FaultCode.PLC_TIMEOUT,
