@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from cellctl import __version__
+from cellctl.argtypes import int_at_least, nonnegative_float, positive_float
 from cellctl.errors import CellctlError
 from cellctl.persistence.cli import add_results_parser
 from cellctl.service.bench_status import add_bench_status_parser
@@ -190,32 +191,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _int_at_least(minimum: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
-_positive_int = _int_at_least(1)
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value >= 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
 def _add_calibration_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument(
@@ -262,7 +237,7 @@ def _build_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument(
         "--samples",
-        type=_int_at_least(2),
+        type=int_at_least(2),
         metavar="N",
         help="Monte Carlo samples (default: the program's)",
     )
@@ -484,7 +459,7 @@ def _build_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     p.add_argument(
         "--sensor-noise-mm",
-        type=_nonnegative_float,
+        type=nonnegative_float,
         default=0.02,
         metavar="MM",
         help="standard deviation of one measured coordinate (default 0.02)",
@@ -498,14 +473,14 @@ def _build_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     p.add_argument(
         "--samples",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         default=20000,
         metavar="N",
         help="parameter sets drawn by --method monte-carlo (default 20000)",
     )
     p.add_argument(
         "--seed",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         metavar="N",
         help="random seed of --method monte-carlo (default 0)",
@@ -551,7 +526,7 @@ def _build_bench_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParse
     )
     p.add_argument(
         "--repeat",
-        type=_positive_int,
+        type=int_at_least(1),
         default=DEFAULT_REPEAT,
         metavar="N",
         help=f"timed evaluations per variant (default {DEFAULT_REPEAT})",
@@ -580,16 +555,6 @@ def _build_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 
 # --------------------------------------------------------------------------- sim-hardware
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
 
 
 def _stdin_lines(loop: Any, queue: Any) -> None:
@@ -728,14 +693,14 @@ def _build_sim_hardware(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     p.add_argument(
         "--seed",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         metavar="N",
         help="seed of the virtual world and its streams (default 0)",
     )
     p.add_argument(
         "--time-scale",
-        type=_positive_float,
+        type=positive_float(),
         default=1.0,
         metavar="F",
         help="motion runs F times faster than real time (default 1)",

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.argtypes import int_at_least, positive_float
 from cellctl.errors import CellctlError
 
 EXIT_OK = 0
@@ -610,26 +611,6 @@ def format_bench_status(report: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------- CLI
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
 def _cmd_bench_status(args: argparse.Namespace) -> int:
     report = bench_status(
         duration_s=args.duration,
@@ -657,21 +638,21 @@ def add_bench_status_parser(sub: argparse._SubParsersAction[argparse.ArgumentPar
     )
     p.add_argument(
         "--duration",
-        type=_positive_float,
+        type=positive_float(),
         default=DEFAULT_DURATION_S,
         metavar="S",
         help=f"seconds per phase (default {DEFAULT_DURATION_S:g})",
     )
     p.add_argument(
         "--connections",
-        type=_positive_int,
+        type=int_at_least(1),
         default=DEFAULT_CONNECTIONS,
         metavar="N",
         help=f"keep-alive connections (default {DEFAULT_CONNECTIONS})",
     )
     p.add_argument(
         "--time-scale",
-        type=_positive_float,
+        type=positive_float(),
         default=DEFAULT_TIME_SCALE,
         metavar="F",
         help=f"simulated motion F times faster than real time (default {DEFAULT_TIME_SCALE:g})",

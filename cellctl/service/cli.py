@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
+
+from cellctl.argtypes import int_at_least, positive_float
 
 DEFAULT_SIM_DB = "cellctl-sim.sqlite"
 
@@ -16,26 +17,6 @@ def _port(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"port must be 0..65535, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {value}")
-    return value
-
-
-def _scale(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"time scale must be a finite number > 0, got {text}")
     return value
 
 
@@ -100,10 +81,16 @@ def add_sim_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParse
         metavar="PATH",
         help=f"SQLite file (default {DEFAULT_SIM_DB})",
     )
-    p.add_argument("--seed", type=_seed, default=0, metavar="N", help="world seed (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int_at_least(0, "seed "),
+        default=0,
+        metavar="N",
+        help="world seed (default 0)",
+    )
     p.add_argument(
         "--time-scale",
-        type=_scale,
+        type=positive_float("time scale "),
         default=1.0,
         metavar="F",
         help="simulated motion runs F times faster than real time (default 1)",

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cellctl.argtypes import int_at_least
 from cellctl.errors import InputFileError
 from cellctl.vision.stripe import StripeResult, extract_stripe
 from cellctl.vision.stripe_bench import DEFAULT_REPEAT, DEFAULT_SIZE
@@ -101,16 +102,6 @@ def _cmd_bench_stripe(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def add_stripe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``stripe FRAME.png [--rows] [--json]`` to the top-level subparsers."""
     p = sub.add_parser(
@@ -144,7 +135,7 @@ def add_bench_stripe_parser(sub: argparse._SubParsersAction[argparse.ArgumentPar
     )
     p.add_argument(
         "--repeat",
-        type=_positive_int,
+        type=int_at_least(1),
         default=DEFAULT_REPEAT,
         metavar="N",
         help=f"timed frames per variant (default {DEFAULT_REPEAT})",

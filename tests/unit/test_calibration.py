@@ -35,6 +35,7 @@ from cellctl.geometry.gantry_model import (
     compensate_array,
 )
 from drivers.sim.gantry_truth import InstallationErrors, VirtualGantry
+from tests.support.gantry import params_of
 
 FloatArray = NDArray[np.float64]
 PAPER = Path(__file__).resolve().parents[2] / "cellctl" / "data" / "paper"
@@ -43,26 +44,6 @@ NOISE_MM = 0.01
 # Parameters that move the compensated points only rigidly (to first order): no data with
 # unknown placements identifies them (docs/gantry-model.md).
 STRUCTURAL = ("h_y_mm", "h_z_mm", "cos_theta_y", "s_y_mm", "s_z_mm")
-
-
-def params_of(e: InstallationErrors) -> GantryParameters:
-    h, d2, r = e.x2_origin_offset_mm, e.x2_direction, e.z_direction
-    return GantryParameters(
-        h_x_mm=h[0],
-        h_y_mm=h[1],
-        h_z_mm=h[2],
-        cos_theta_y=d2[1],
-        cos_theta_z=d2[2],
-        cos_psi_x=r[0],
-        cos_psi_y=r[1],
-        s_y_mm=e.s_y_mm,
-        s_z_mm=e.s_z_mm,
-        k_x1=e.k_x1,
-        k_x2=e.k_x2,
-        k_y=e.k_y,
-        k_z=e.k_z,
-        l0_mm=e.rail_spacing_mm,
-    )
 
 
 def read_table(name: str) -> dict[str, FloatArray]:

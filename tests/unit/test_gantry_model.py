@@ -28,31 +28,11 @@ from cellctl.geometry.gantry_model import (
     uncompensate,
 )
 from drivers.sim.gantry_truth import InstallationErrors, VirtualGantry
+from tests.support.gantry import params_of
 
 PAPER = Path(__file__).resolve().parents[2] / "cellctl" / "data" / "paper"
 LOW = np.array([0.0, 0.0, -600.0])
 HIGH = np.array([2000.0, 1500.0, 600.0])
-
-
-def params_of(e: InstallationErrors) -> GantryParameters:
-    """The model parameters that describe the simulator's installation errors."""
-    h, d2, r = e.x2_origin_offset_mm, e.x2_direction, e.z_direction
-    return GantryParameters(
-        h_x_mm=h[0],
-        h_y_mm=h[1],
-        h_z_mm=h[2],
-        cos_theta_y=d2[1],
-        cos_theta_z=d2[2],
-        cos_psi_x=r[0],
-        cos_psi_y=r[1],
-        s_y_mm=e.s_y_mm,
-        s_z_mm=e.s_z_mm,
-        k_x1=e.k_x1,
-        k_x2=e.k_x2,
-        k_y=e.k_y,
-        k_z=e.k_z,
-        l0_mm=e.rail_spacing_mm,
-    )
 
 
 def table3() -> dict[str, list[float]]:
