@@ -20,6 +20,7 @@ from typing import Any
 import structlog
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from cellctl import __version__
@@ -335,10 +336,14 @@ def create_app(
         m: ServiceMetrics = request.app.state.metrics
         return Response(m.render(), media_type=CONTENT_TYPE_LATEST)
 
-    index = (resources.files("cellctl.service") / "static" / "index.html").read_text("utf-8")
+    static_dir = resources.files("cellctl.service") / "static"
+    index = (static_dir / "index.html").read_text("utf-8")
 
     @app.get("/", include_in_schema=False)
     async def hmi() -> HTMLResponse:
         return HTMLResponse(index)
+
+    # The HMI's scripts and styles: vendored files only, no CDN (the cell has no internet).
+    app.mount("/static", StaticFiles(directory=str(static_dir)), name="static")
 
     return app
