@@ -34,6 +34,7 @@ from cellctl.errors import CellctlError
 from cellctl.persistence.cli import add_results_parser
 from cellctl.service.bench_status import add_bench_status_parser
 from cellctl.service.cli import add_serve_parser, add_sim_parser
+from cellctl.service.soak import add_soak_parser
 from cellctl.vision.stripe_cli import add_bench_stripe_parser, add_stripe_parser
 
 if TYPE_CHECKING:
@@ -729,6 +730,7 @@ COMMANDS: list[Builder] = [
     add_sim_parser,
     add_serve_parser,
     add_results_parser,
+    add_soak_parser,
 ]
 
 

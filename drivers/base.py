@@ -45,6 +45,9 @@ class GantryPosition:
 
 @dataclass(frozen=True)
 class GantryStatus:
+    """Gantry status. ``reset_request``: the PLC's latched reset request (the line's reset
+    push-button pressed since the host last acknowledged it; docs/plc-register-map.md)."""
+
     ready: bool
     busy: bool
     in_position: bool
@@ -55,6 +58,7 @@ class GantryStatus:
     alarm_code: int
     position: GantryPosition
     link: LinkState = LinkState.CONNECTED
+    reset_request: bool = False
 
 
 @dataclass(frozen=True)
@@ -152,3 +156,13 @@ class Camera(Protocol):
     async def grab(
         self, pose: GantryPosition | None = None, timeout_s: float | None = None
     ) -> Frame: ...
+
+
+@runtime_checkable
+class ResetRequestSource(Protocol):
+    """A controller with a reset-request input (the gantry PLC's RESET_REQUEST bit): its status
+    carries ``reset_request`` (latched by the controller), and the host clears the latch with
+    :meth:`acknowledge_reset_request` once it has taken the request."""
+
+    async def status(self, timeout_s: float | None = None) -> GantryStatus: ...
+    async def acknowledge_reset_request(self, timeout_s: float | None = None) -> None: ...

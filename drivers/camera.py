@@ -224,6 +224,12 @@ class GenICamCamera(ExecutorCamera):
         self._acquirer: Any = None
 
     def _open_blocking(self) -> None:
+        # The producer first: a wrong path is the likelier mistake on a cell, and says more.
+        if not Path(self.cti_file).is_file():
+            raise NotConnectedError(
+                f"{self.name}: GenTL producer {self.cti_file!r} not found (camera.cti_file: "
+                "the .cti file of the camera vendor's SDK)"
+            )
         try:
             from harvesters.core import Harvester  # optional dependency
         except ImportError as exc:
@@ -231,8 +237,6 @@ class GenICamCamera(ExecutorCamera):
                 f"{self.name}: the 'harvesters' package is not installed "
                 "(pip install 'cellctl[genicam]')"
             ) from exc
-        if not Path(self.cti_file).is_file():
-            raise NotConnectedError(f"{self.name}: GenTL producer {self.cti_file!r} not found")
         h = Harvester()
         try:
             h.add_file(self.cti_file)

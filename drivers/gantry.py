@@ -2,10 +2,12 @@
 
 Register map (``docs/plc-register-map.md``, "Gantry PLC"): the common header (registers 0..9,
 see :mod:`drivers.modbus`), then the actual positions X1, X2, Y, Z, R and the skew X2 - X1 as
-scaled DINT (0.001 mm, R in 0.001 deg). Targets go in the command block as X (the middle of the
-beam, mean of X1 and X2), Y, Z, R. The driver refuses targets outside its soft limits before
-sending anything (:class:`LimitError`), waits for the PLC's DONE + IN_POSITION *and* checks the
-actual positions against the target itself, and watches the X1/X2 skew (:class:`SkewFault`).
+scaled DINT (0.001 mm, R in 0.001 deg), then REQUESTS (register 22: bit 0 RESET_REQUEST, the
+line's latched reset request, acknowledged by writing 1 to RESET_ACK, register 112). Targets
+go in the command block as X (the middle of the beam, mean of X1 and X2), Y, Z, R. The driver
+refuses targets outside its soft limits before sending anything (:class:`LimitError`), waits
+for the PLC's DONE + IN_POSITION *and* checks the actual positions against the target itself,
+and watches the X1/X2 skew (:class:`SkewFault`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,13 @@ GANTRY_DEVICE_ID = 1
 
 AXES = ("X1", "X2", "Y", "Z", "R")
 
+REQUESTS_ADDRESS = 22
+"""Status register REQUESTS: requests from the PLC to the host (bit 0 RESET_REQUEST)."""
+RESET_REQUEST_BIT = 0x0001
+"""REQUESTS bit 0: reset requested (latched by the PLC; bits 1..15 are reserved, 0)."""
+RESET_ACK_ADDRESS = 112
+"""Command register RESET_ACK: the host writes 1 to clear RESET_REQUEST (reads back 0)."""
+
 GANTRY_ALARMS: dict[int, AlarmInfo] = {
     **{101 + i: AlarmInfo(101 + i, f"{a} drive fault", AxisAlarm) for i, a in enumerate(AXES)},
     **{
@@ -80,6 +89,7 @@ class GantryFrame:
     z: int
     r: int
     skew: int
+    reset_request: bool = False
 
     @property
     def position(self) -> GantryPosition:
@@ -105,6 +115,7 @@ class GantryFrame:
             alarm_code=h.alarm_code,
             position=self.position,
             link=link,
+            reset_request=self.reset_request,
         )
 
 
@@ -116,8 +127,11 @@ def decode_gantry_status(words: Sequence[int]) -> GantryFrame:
     x1, x2, y, z, r, skew = (decode_dint(w[i : i + 2]) for i in range(10, 22, 2))
     if skew != x2 - x1:
         raise ProtocolError(f"{what}: SKEW {skew} counts but X2 - X1 = {x2 - x1} counts")
-    check_reserved(w[22:], 22, what)
-    return GantryFrame(header, x1, x2, y, z, r, skew)
+    requests = w[REQUESTS_ADDRESS]
+    if requests & ~RESET_REQUEST_BIT:
+        raise ProtocolError(f"{what}: REQUESTS 0x{requests:04X} has reserved bits set")
+    check_reserved(w[REQUESTS_ADDRESS + 1 :], REQUESTS_ADDRESS + 1, what)
+    return GantryFrame(header, x1, x2, y, z, r, skew, bool(requests & RESET_REQUEST_BIT))
 
 
 def encode_gantry_status(frame: GantryFrame) -> list[int]:
@@ -125,7 +139,7 @@ def encode_gantry_status(frame: GantryFrame) -> list[int]:
     regs = encode_header(frame.header)
     for v in (frame.x1, frame.x2, frame.y, frame.z, frame.r, frame.skew):
         regs += encode_dint(v)
-    return [*regs, 0, 0]
+    return [*regs, RESET_REQUEST_BIT if frame.reset_request else 0, 0]
 
 
 @dataclass(frozen=True)
@@ -240,6 +254,13 @@ class ModbusGantry(HandshakeDriver[GantryFrame]):
         """A fresh status read. Raises on a down link, bad data or a lost PLC heartbeat."""
         frame = await self._read(Deadline(timeout_s))
         return frame.to_status()
+
+    async def acknowledge_reset_request(self, timeout_s: float | None = None) -> None:
+        """Clear the PLC's latched RESET_REQUEST (write 1 to RESET_ACK, register 112). Call it
+        once the request has been taken (or deliberately ignored): the PLC latches the next
+        press only after this. Raises on a down link or a silent PLC; nothing is retried."""
+        deadline = Deadline(timeout_s)
+        await self.link.write(RESET_ACK_ADDRESS, [1], deadline.remaining())
 
     def last_status(self) -> GantryStatus | None:
         """The last status read (no I/O), with the link's current state; None before any read.

@@ -194,9 +194,16 @@ class LaserLinkStats:
     reconnect_attempts: int = 0
     reconnects: int = 0
     last_error: str = ""
+    last_rejected: str = ""
+    """Why the last discarded frame was refused, and its first bytes (for error messages)."""
 
     def corruption(self) -> tuple[int, int, int]:
         return (self.noise_bytes, self.rejected_frames, self.unattributed_errors)
+
+    def marks(self) -> tuple[int, int, int, int]:
+        """:meth:`corruption` and the late (other sequence number) replies, for a call's
+        error message."""
+        return (*self.corruption(), self.late_replies)
 
 
 @dataclass
@@ -429,24 +436,28 @@ class SerialLaserHead:
     def _no_reply(
         self,
         command: Command,
-        mark: tuple[int, int, int],
+        mark: tuple[int, int, int, int],
         attempts: str,
         started: float,
         executed: bool | None,
         detail: str = "",
     ) -> DriverError:
-        noise, rejected, unattributed = (
-            a - b for a, b in zip(self.stats.corruption(), mark, strict=True)
+        noise, rejected, unattributed, late = (
+            a - b for a, b in zip(self.stats.marks(), mark, strict=True)
         )
         elapsed = time.monotonic() - started
         msg = f"no valid reply from the laser head to {command.text} ({attempts}, {elapsed:.3f} s)"
         if detail:
             msg += f"; {detail}"
+        if late:
+            msg += f"; {late} reply(ies) with another sequence number ignored"
         if noise or rejected or unattributed:
             msg += (
                 f"; corrupt line: {noise} noise byte(s), {rejected} bad frame(s), "
                 f"{unattributed} unattributed error reply(ies) discarded"
             )
+            if rejected and self.stats.last_rejected:
+                msg += f" (last bad frame: {self.stats.last_rejected})"
             err: DriverError = LaserProtocolError(msg, executed=executed)
         else:
             err = LaserCommandTimeout(msg, executed=executed)
@@ -457,7 +468,7 @@ class SerialLaserHead:
         self, link: _Link, command: Command, deadline: float, *, executed: bool | None = None
     ) -> Reply:
         started = time.monotonic()
-        mark = self.stats.corruption()
+        mark = self.stats.marks()
         accept: set[int] = set()
         attempts = 0
         wait = self.settings.effective_reply_timeout_s
@@ -498,7 +509,7 @@ class SerialLaserHead:
             )
         prev = self._last_action_seq
         seq = self._alloc_seq(avoid=prev)
-        mark = self.stats.corruption()
+        mark = self.stats.marks()
         wait = self.settings.effective_reply_timeout_s
         if command.verb in _ACQUIRING_VERBS:
             wait += (self._exposure_us or EXPOSURE_MAX_US) * 1e-6
@@ -525,7 +536,7 @@ class SerialLaserHead:
         seq: int,
         prev: int | None,
         deadline: float,
-        mark: tuple[int, int, int],
+        mark: tuple[int, int, int, int],
         started: float,
     ) -> Reply:
         """The action's reply did not come: ask the head whether it performed it."""
@@ -594,8 +605,10 @@ class SerialLaserHead:
         now = time.monotonic()
         parser = link.parser
         gap = now - link.last_rx
-        if gap > self.settings.effective_inter_byte_timeout_s and parser.abandon_partial():
-            self.stats.rejected_frames += 1
+        if gap > self.settings.effective_inter_byte_timeout_s:
+            partial = parser.abandon_partial()
+            if partial is not None:
+                self._note_rejected(partial)
         link.last_rx = now
         noise_before = parser.scanner.noise_bytes
         items = parser.feed(data)
@@ -603,7 +616,7 @@ class SerialLaserHead:
         waiter = self._waiter if link is self._link else None
         for item in items:
             if isinstance(item, Rejected):
-                self.stats.rejected_frames += 1
+                self._note_rejected(item)
                 continue
             if item.seq is None:
                 self.stats.unattributed_errors += 1
@@ -612,6 +625,11 @@ class SerialLaserHead:
                 continue
             if waiter is not None and not waiter.future.done():
                 waiter.future.set_result(item)
+
+    def _note_rejected(self, item: Rejected) -> None:
+        self.stats.rejected_frames += 1
+        shown = item.data if len(item.data) <= 40 else item.data[:37] + b"..."
+        self.stats.last_rejected = f"{item.reason.value}, {shown!r}"
 
     def _on_lost(self, link: _Link, exc: Exception | None) -> None:
         if not link.closed.done():

@@ -534,9 +534,22 @@ def _require(reply: Reply, what: str, keys: Sequence[str]) -> dict[str, str]:
     return fields
 
 
+_EXPECTED: dict[re.Pattern[str], str] = {
+    _UINT: "an unsigned decimal integer without leading zeros",
+    _BOOL: "0 or 1",
+    _TEMP: "a signed temperature with one decimal, e.g. +35.2",
+    _RANGE: "a range in mm with three decimals, e.g. 251.337",
+    _COORD: "a signed coordinate in mm with four decimals, e.g. -12.3456",
+    _SEQ_OR_NONE: "two upper-case hex digits or --",
+    _TOKEN: "1..24 characters A-Z a-z 0-9 . _ + -",
+}
+
+
 def _match(pattern: re.Pattern[str], value: str, what: str) -> str:
     if not pattern.fullmatch(value):
-        raise ProtocolError(f"{what}: malformed value {value!r}")
+        expected = _EXPECTED.get(pattern)
+        hint = f" (expected {expected})" if expected else ""
+        raise ProtocolError(f"{what}: malformed value {value!r}{hint}")
     return value
 
 

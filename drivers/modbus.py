@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Generic, Literal, TypeVar
 
 from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 from pymodbus.pdu import ModbusPDU
 
@@ -709,10 +710,7 @@ class ModbusLink:
         except ModbusException as exc:
             raise ProtocolError(f"{name}: {what}: {exc}") from exc
         if pdu.isError():
-            raise ProtocolError(
-                f"{name}: {what}: Modbus exception response, code "
-                f"{getattr(pdu, 'exception_code', '?')}"
-            )
+            raise ProtocolError(f"{name}: {what}: {_exception_text(pdu)}")
         return pdu
 
     async def _execute(self, op: _Op, timeout_s: float, what: str) -> ModbusPDU:
@@ -823,6 +821,16 @@ class ModbusLink:
                 async with asyncio.timeout(seconds):
                     await self._wake.wait()
         self._wake.clear()
+
+
+def _exception_text(pdu: ModbusPDU) -> str:
+    """``Modbus exception response, code 2 (ILLEGAL_ADDRESS)``: the code and pymodbus's name."""
+    code = getattr(pdu, "exception_code", None)
+    try:
+        name = f" ({ExcCodes(code).name})" if code is not None else ""
+    except ValueError:
+        name = " (not a standard exception code)"
+    return f"Modbus exception response, code {code if code is not None else '?'}{name}"
 
 
 async def _cancel_and_wait(task: asyncio.Future[ModbusPDU]) -> None:

@@ -21,9 +21,12 @@ load, written back on save and covered by the checksum.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+import os
+import secrets
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -179,7 +182,28 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
     doc["checksum"] = {"algorithm": CHECKSUM_ALGORITHM, "value": document_checksum(doc)}
     _parse_document(doc, str(path), None)  # refuse to write what could not be read back
     text = json.dumps(doc, indent=2, sort_keys=False, ensure_ascii=True, allow_nan=False)
-    Path(path).write_text(text + "\n", encoding="ascii")
+    write_atomically(path, (text + "\n").encode("ascii"))
+
+
+def write_atomically(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that ``path`` holds either its old content or all of
+    ``data``, never a truncated mix: a temporary file in the same directory, fsync, then
+    :func:`os.replace` (atomic on POSIX and Windows). ``OSError`` if it cannot be written; the
+    temporary file is removed then and ``path`` is untouched."""
+    target = Path(path)
+    tmp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
+    # os.open with 0o666, not mkstemp: the file gets the umask's permissions (mkstemp: 0600).
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def bundled_calibrations() -> tuple[str, ...]:
@@ -396,6 +420,14 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     method = rd.text(rd.key(doc, "method", "the calibration file"), "method")
     source = rd.obj(rd.key(doc, "source", "the calibration file"), "source")
     extra = {k: v for k, v in doc.items() if k not in KNOWN_SECTIONS}
+    sensor = extra.get(SENSOR_SECTION)
+    # A section that says it is a sensor calibration is checked whole. One without the format
+    # mark (written before the section was specified) is kept as is, and refused by
+    # SensorCalibration.from_json when a sweep cycle needs it.
+    if isinstance(sensor, dict) and "format" in sensor:
+        _check_sensor_section(rd, sensor)
+    elif sensor is not None and not isinstance(sensor, dict):
+        raise rd.fail(f"sensor must be a JSON object, got {type(sensor).__name__}")
     return Calibration(
         name=name,
         created_at=created_at,
@@ -412,6 +444,107 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
         rank=rank_raw,
         extra_sections=extra,
     )
+
+
+SENSOR_SECTION = "sensor"
+"""The laser head's calibration (written by ``cellctl.vision.sensor_calibration``)."""
+_SENSOR_FORMAT = "cellctl-sensor"
+_SENSOR_VERSION = 1
+# OpenCV's distortion models: (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, tx, ty]]]]).
+_DIST_COEFF_COUNTS = (4, 5, 8, 12, 14)
+
+
+def _check_sensor_section(rd: _Reader, raw: Any) -> None:
+    """Check the ``"sensor"`` section's structure, so that a bad one is refused when the file
+    is loaded (naming the entry) rather than when a sweep cycle first needs it.
+
+    Only the layout of ``SensorCalibration.to_json`` is checked here (this layer may not import
+    the vision layer): every entry present, numbers finite, matrices and vectors of the right
+    shape, focal lengths, image size, stand-off and baseline positive, the laser-plane normal
+    non-zero. Statistics (``rms``, ``std``, counts) only need the right type."""
+    sec = rd.obj(raw, "sensor")
+    if sec.get("format") != _SENSOR_FORMAT or sec.get("version") != _SENSOR_VERSION:
+        raise rd.fail(
+            f"sensor: expected format {_SENSOR_FORMAT!r} version {_SENSOR_VERSION}, got "
+            f"{sec.get('format')!r:.40} {sec.get('version')!r:.20}"
+        )
+    design = rd.obj(rd.key(sec, "design", "sensor"), "sensor.design")
+    for name in ("standoff_mm", "baseline_mm"):
+        v = rd.number(rd.key(design, name, "sensor.design"), f"sensor.design.{name}")
+        if v <= 0.0:
+            raise rd.fail(f"sensor.design.{name} must be > 0, got {v}")
+
+    cam = rd.obj(rd.key(sec, "camera", "sensor"), "sensor.camera")
+    for name in ("width", "height"):
+        _integer(rd, rd.key(cam, name, "sensor.camera"), f"sensor.camera.{name}", minimum=1)
+    k = _matrix(rd, rd.key(cam, "camera_matrix", "sensor.camera"), "sensor.camera.camera_matrix")
+    if k.shape != (3, 3):
+        raise rd.fail(f"sensor.camera.camera_matrix must be 3x3, got {k.shape[0]}x{k.shape[1]}")
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise rd.fail(
+            f"sensor.camera.camera_matrix: focal lengths fx, fy must be > 0, got "
+            f"{k[0, 0]}, {k[1, 1]}"
+        )
+    dist = _vector(rd, rd.key(cam, "dist_coeffs", "sensor.camera"), "sensor.camera.dist_coeffs")
+    if dist.size not in _DIST_COEFF_COUNTS:
+        raise rd.fail(
+            f"sensor.camera.dist_coeffs must hold {', '.join(map(str, _DIST_COEFF_COUNTS))} "
+            f"coefficients, got {dist.size}"
+        )
+    rd.number(rd.key(cam, "rms_px", "sensor.camera"), "sensor.camera.rms_px")
+    for name in ("std_camera_px", "std_dist", "per_view_rms_px"):
+        _vector(rd, rd.key(cam, name, "sensor.camera"), f"sensor.camera.{name}")
+    _integer(rd, rd.key(cam, "n_views", "sensor.camera"), "sensor.camera.n_views", minimum=0)
+    if not isinstance(rd.key(cam, "rejected_views", "sensor.camera"), list):
+        raise rd.fail("sensor.camera.rejected_views must be a list")
+
+    lp = rd.obj(rd.key(sec, "laser_plane", "sensor"), "sensor.laser_plane")
+    normal = _vector(rd, rd.key(lp, "normal", "sensor.laser_plane"), "sensor.laser_plane.normal")
+    if normal.size != 3 or not float(np.linalg.norm(normal)) > 1e-12:
+        raise rd.fail(
+            f"sensor.laser_plane.normal must be a non-zero 3-vector, got {normal.tolist()}"
+        )
+    for name in ("distance_mm", "rms_mm", "distance_std_mm"):
+        rd.number(rd.key(lp, name, "sensor.laser_plane"), f"sensor.laser_plane.{name}")
+    _vector(
+        rd, rd.key(lp, "normal_std_deg", "sensor.laser_plane"), "sensor.laser_plane.normal_std_deg"
+    )
+    for name in ("n_points", "n_poses"):
+        _integer(rd, rd.key(lp, name, "sensor.laser_plane"), f"sensor.laser_plane.{name}", 0)
+    rd.obj(rd.key(lp, "rejected", "sensor.laser_plane"), "sensor.laser_plane.rejected")
+
+    mount = rd.obj(rd.key(sec, "mount", "sensor"), "sensor.mount")
+    for name in ("rotvec_deg", "translation_mm", "rotation_std_deg", "translation_std_mm"):
+        v = _vector(rd, rd.key(mount, name, "sensor.mount"), f"sensor.mount.{name}")
+        if v.size != 3:
+            raise rd.fail(f"sensor.mount.{name} must hold 3 numbers, got {v.size}")
+    rd.number(rd.key(mount, "rms_mm", "sensor.mount"), "sensor.mount.rms_mm")
+    for name in ("n_points", "n_positions"):
+        _integer(rd, rd.key(mount, name, "sensor.mount"), f"sensor.mount.{name}", 0)
+    rd.obj(rd.key(mount, "rejected", "sensor.mount"), "sensor.mount.rejected")
+
+
+def _integer(rd: _Reader, value: Any, what: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise rd.fail(f"{what} must be an integer, got {value!r:.40}")
+    if value < minimum:
+        raise rd.fail(f"{what} must be >= {minimum}, got {value}")
+    return value
+
+
+def _vector(rd: _Reader, value: Any, what: str) -> FloatArray:
+    if not isinstance(value, list):
+        raise rd.fail(f"{what} must be a list of numbers, got {type(value).__name__}")
+    return np.array([rd.number(v, f"{what}[{i}]") for i, v in enumerate(value)], dtype=float)
+
+
+def _matrix(rd: _Reader, value: Any, what: str) -> FloatArray:
+    if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+        raise rd.fail(f"{what} must be a matrix (a list of rows)")
+    rows = [_vector(rd, r, f"{what}[{i}]") for i, r in enumerate(value)]
+    if len({r.size for r in rows}) != 1:
+        raise rd.fail(f"{what}: rows of different lengths {[r.size for r in rows]}")
+    return np.vstack(rows)
 
 
 def _check_timestamp(rd: _Reader, text: str) -> None:

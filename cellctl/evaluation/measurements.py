@@ -217,5 +217,8 @@ def write_point_csv(
     path: str | Path,
     points: Mapping[str, Sequence[float] | NDArray[np.float64]],
 ) -> None:
-    """Write points to ``path`` in the contract format."""
-    Path(path).write_text(format_point_csv(points), encoding="utf-8")
+    """Write points to ``path`` in the contract format, atomically (a failed write leaves an
+    existing file as it was)."""
+    from cellctl.calibration.calfile import write_atomically
+
+    write_atomically(path, format_point_csv(points).encode("utf-8"))

@@ -372,6 +372,8 @@ class _Validator:
         version_raw = doc["version"]
         if isinstance(version_raw, bool) or not isinstance(version_raw, str | int):
             raise self.fail(("version",), "must be a string or an integer")
+        if not str(version_raw).strip():
+            raise self.fail(("version",), "must not be empty")
         description = self.string(doc.get("description", ""), ("description",))
         defaults = self.defaults(doc.get("defaults", {}))
         features_raw = doc["features"]
@@ -515,10 +517,21 @@ class _Validator:
                         f"duplicate id {ident!r} (also at {_key_text(seen[ident])})",
                     )
                 seen[ident] = path
-        flanges = sum(1 for f in features if f.kind == "flange_point")
-        if flanges < MIN_FLANGE_POINTS:
+        flanges = [f for f in features if f.kind == "flange_point"]
+        if len(flanges) < MIN_FLANGE_POINTS:
             raise self.fail(
                 ("features",),
                 f"a best fit needs at least {MIN_FLANGE_POINTS} flange_point features, "
-                f"got {flanges}",
+                f"got {len(flanges)}",
+            )
+        # Collinear (or coincident) nominals leave the rotation about their line free: every
+        # best fit would then be arbitrary, so the program is refused, not the part.
+        nominals = np.array([f.nominal_mm for f in flanges])
+        spread = np.linalg.svd(nominals - nominals.mean(axis=0), compute_uv=False)
+        if spread[1] <= 1e-6 * spread[0] + 1e-9:
+            raise self.fail(
+                ("features",),
+                "the flange_point nominals "
+                f"({', '.join(f.id for f in flanges)}) are collinear: they do not fix a best "
+                "fit (need three points not on one line)",
             )

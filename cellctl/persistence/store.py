@@ -441,22 +441,79 @@ class ResultStore:
         return self._read("get", lambda conn: self._select(conn, cycle_id))
 
     def list_results(
-        self, *, part_id: str | None = None, since: datetime | None = None, limit: int = 100
+        self,
+        *,
+        part_id: str | None = None,
+        since: datetime | None = None,
+        limit: int = 100,
+        until: datetime | None = None,
+        decision: str | None = None,
+        state: str | None = None,
+        offset: int = 0,
     ) -> list[CycleRecord]:
-        """Cycles of every state, newest first (by start time), started at or after ``since``
-        (aware datetime), for ``part_id`` if given; at most ``limit`` (>= 1)."""
-        if limit < 1:
+        """Cycles of every state, newest first (by start time, then id), started at or after
+        ``since`` and before ``until`` (aware datetimes), for ``part_id``, ``decision``
+        (accept | reject) and ``state`` (running | done | fault | aborted) if given; at most
+        ``limit`` (>= 1) after skipping ``offset`` (>= 0) matching cycles."""
+        return self.page_results(
+            part_id=part_id,
+            since=since,
+            until=until,
+            decision=decision,
+            state=state,
+            limit=limit,
+            offset=offset,
+            with_total=False,
+        )[0]
+
+    def count_results(
+        self,
+        *,
+        part_id: str | None = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        decision: str | None = None,
+        state: str | None = None,
+    ) -> int:
+        """How many cycles :meth:`list_results` with these filters matches (no limit)."""
+        where = _result_filters(part_id, since, until, decision, state)
+        query = sa.select(sa.func.count()).select_from(cycles).where(*where)
+        return self._read("count_results", lambda conn: int(conn.execute(query).scalar_one()))
+
+    def page_results(
+        self,
+        *,
+        part_id: str | None = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        decision: str | None = None,
+        state: str | None = None,
+        limit: int = 100,
+        offset: int = 0,
+        with_total: bool = True,
+    ) -> tuple[list[CycleRecord], int | None]:
+        """One page of :meth:`list_results` and (``with_total``) the number of cycles matching
+        the filters regardless of limit/offset, both read in one transaction (else None)."""
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
             raise PersistenceError(f"limit must be >= 1, got {limit}")
-        query = sa.select(cycles)
-        if part_id is not None:
-            query = query.where(cycles.c.part_id == part_id)
-        if since is not None:
-            query = query.where(cycles.c.started_at >= _aware(since, "since"))
-        query = query.order_by(cycles.c.started_at.desc(), cycles.c.cycle_id.desc()).limit(limit)
-        return self._read(
-            "list_results",
-            lambda conn: [CycleRecord.from_row(r) for r in conn.execute(query).mappings()],
+        if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
+            raise PersistenceError(f"offset must be >= 0, got {offset}")
+        where = _result_filters(part_id, since, until, decision, state)
+        query = (
+            sa.select(cycles)
+            .where(*where)
+            .order_by(cycles.c.started_at.desc(), cycles.c.cycle_id.desc())
+            .limit(limit)
+            .offset(offset)
         )
+        counting = sa.select(sa.func.count()).select_from(cycles).where(*where)
+
+        def read(conn: sa.Connection) -> tuple[list[CycleRecord], int | None]:
+            records = [CycleRecord.from_row(r) for r in conn.execute(query).mappings()]
+            total = int(conn.execute(counting).scalar_one()) if with_total else None
+            return records, total
+
+        return self._read("list_results", read)
 
     def iter_since(self, since: datetime | None) -> list[CycleRecord]:
         """Every cycle started at or after ``since`` (None: all), oldest first."""
@@ -525,6 +582,32 @@ class ResultStore:
             ]
 
         return self._read("list_audit", read)
+
+
+def _result_filters(
+    part_id: str | None,
+    since: datetime | None,
+    until: datetime | None,
+    decision: str | None,
+    state: str | None,
+) -> list[sa.ColumnElement[bool]]:
+    """The WHERE clauses of a results query; PersistenceError names a bad filter value."""
+    where: list[sa.ColumnElement[bool]] = []
+    if part_id is not None:
+        where.append(cycles.c.part_id == part_id)
+    if since is not None:
+        where.append(cycles.c.started_at >= _aware(since, "since"))
+    if until is not None:
+        where.append(cycles.c.started_at < _aware(until, "until"))
+    if decision is not None:
+        if decision not in DECISIONS:
+            raise PersistenceError(f"decision must be accept or reject, not {decision!r}")
+        where.append(cycles.c.decision == decision)
+    if state is not None:
+        if state not in CYCLE_STATES:
+            raise PersistenceError(f"state must be one of {', '.join(CYCLE_STATES)}, not {state!r}")
+        where.append(cycles.c.state == state)
+    return where
 
 
 def _aware(value: datetime, what: str) -> datetime:

@@ -112,3 +112,70 @@ audit_log = sa.Table(
     sa.Column("detail", sa.JSON, nullable=False),
 )
 sa.Index("ix_audit_log_at", audit_log.c.at)
+
+GOLDEN_STATES = ("queued", "running", "done", "fault", "aborted")
+#: States of a golden run that has not ended (finished_at is NULL exactly in these).
+GOLDEN_OPEN_STATES = ("queued", "running")
+
+# JSON columns of golden_runs store Python None as SQL NULL, so that "IS NULL" in the CHECK
+# constraints and queries (the drift baseline: the newest run with deviations) means "none".
+_JSON_OR_NULL = sa.JSON(none_as_null=True)
+
+golden_runs = sa.Table(
+    "golden_runs",
+    metadata,
+    sa.Column("golden_cycle_id", sa.String(64), primary_key=True),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.Column("requested_by_role", sa.String(32), nullable=False),
+    sa.Column("requested_by_name", sa.String(200), nullable=False),
+    sa.Column("requested_at", UTCDateTime, nullable=False),
+    sa.Column("started_at", UTCDateTime, nullable=True),
+    sa.Column("finished_at", UTCDateTime, nullable=True),
+    sa.Column("fault_code", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("fault_text", sa.Text, nullable=False),
+    sa.Column("drift_limit_mm", sa.Float, nullable=False),
+    # The golden sample's reference (CMM) coordinates used, part frame: id -> [x, y, z] mm.
+    sa.Column("reference_mm", _JSON_OR_NULL, nullable=True),
+    # Raw cell readings of the run (id -> [x, y, z] mm): the fit can be repeated later.
+    sa.Column("raw_measurements", _JSON_OR_NULL, nullable=True),
+    # {"name", "created_at", "checksum"} of the calibration active when the run measured, and
+    # of the proposal; the proposal's whole document (with its checksum) for activation.
+    sa.Column("active", _JSON_OR_NULL, nullable=True),
+    sa.Column("proposed", _JSON_OR_NULL, nullable=True),
+    sa.Column("proposed_document", _JSON_OR_NULL, nullable=True),
+    sa.Column("calibration_error", sa.Text, nullable=True),
+    # [{"name", "active", "active_u", "proposed", "proposed_u"}] in the parameters' units.
+    sa.Column("parameters", _JSON_OR_NULL, nullable=True),
+    sa.Column("rms_before_mm", sa.Float, nullable=True),
+    sa.Column("rms_after_mm", sa.Float, nullable=True),
+    # id -> [dx, dy, dz] mm (design frame) with the active calibration, and their change since
+    # the previous run that measured.
+    sa.Column("deviations_mm", _JSON_OR_NULL, nullable=True),
+    sa.Column("drift_mm", _JSON_OR_NULL, nullable=True),
+    sa.Column("drift_max_mm", sa.Float, nullable=True),
+    sa.Column("drift_alarm", sa.Boolean, nullable=False),
+    sa.Column("activated_at", UTCDateTime, nullable=True),
+    sa.Column("activated_by_role", sa.String(32), nullable=True),
+    sa.Column("activated_by_name", sa.String(200), nullable=True),
+    # Checksum of the calibration the service was configured with when this proposal was
+    # activated (NULL: none configured): a restart restores the activation only on that base.
+    sa.Column("base_checksum", sa.String(128), nullable=True),
+    sa.CheckConstraint(_in("state", GOLDEN_STATES), name="state_known"),
+    sa.CheckConstraint(
+        f"({_in('state', GOLDEN_OPEN_STATES)} AND finished_at IS NULL) "
+        f"OR (NOT {_in('state', GOLDEN_OPEN_STATES)} AND finished_at IS NOT NULL)",
+        name="finished_iff_ended",
+    ),
+    sa.CheckConstraint("state <> 'fault' OR fault_code <> 0", name="fault_has_code"),
+    sa.CheckConstraint("state <> 'done' OR fault_code = 0", name="done_without_fault"),
+    sa.CheckConstraint("fault_code >= 0", name="fault_code_nonnegative"),
+    sa.CheckConstraint("drift_limit_mm > 0", name="drift_limit_positive"),
+    # Only a finished run's proposal can be activated, and an activation says who did it.
+    sa.CheckConstraint(
+        "activated_at IS NULL OR (state = 'done' AND proposed_document IS NOT NULL "
+        "AND activated_by_name IS NOT NULL AND activated_by_role IS NOT NULL)",
+        name="activation_valid",
+    ),
+)
+sa.Index("ix_golden_runs_requested_at", golden_runs.c.requested_at)
+sa.Index("ix_golden_runs_activated_at", golden_runs.c.activated_at)

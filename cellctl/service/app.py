@@ -28,12 +28,17 @@ from cellctl.calibration.calfile import Calibration, load_calibration
 from cellctl.evaluation.program import load_program
 from cellctl.persistence.db import make_engine, upgrade
 from cellctl.persistence.store import ResultStore, make_provenance
-from cellctl.service.auth import TokenTable
+from cellctl.service import plc_reset
+from cellctl.service.alarms import AlarmBook
+from cellctl.service.auth import TokenTable, install_openapi_errors
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
 from cellctl.service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
+from cellctl.service.routers import alarms as alarm_routes
 from cellctl.service.routers import calibration as calibration_routes
-from cellctl.service.routers import cycles, events, health, results, status
+from cellctl.service.routers import cell, cycles, events, health, results, session, spc, status
+from cellctl.service.routers import config as config_routes
+from cellctl.service.runtime_config import RuntimeConfig
 from cellctl.service.settings import CellSettings, SettingsError
 from cellctl.vision.sensor_calibration import SensorCalibration, sensor_calibration_of
 from drivers.base import Camera, Gantry, LaserHead, Scara
@@ -57,13 +62,19 @@ class CellHardware:
 
 
 def hardware_from_settings(settings: CellSettings) -> CellHardware:
-    """The real drivers at the endpoints of ``settings``. SettingsError for
-    ``measurement = "sweep"``: the real camera's connection has no setting yet."""
+    """The real drivers at the endpoints of ``settings``; with ``measurement = "sweep"`` also
+    the head's GenICam camera of ``[camera]`` (nothing is opened here: a missing producer file
+    or device is reported when the camera connects, at homing)."""
+    camera: Camera | None = None
     if settings.measurement == "sweep":
-        raise SettingsError(
-            'measurement = "sweep" needs the head\'s camera, but the real camera path is not '
-            'configured yet (no camera setting); use measurement = "point" on a real cell'
-        )
+        from drivers.camera import GenICamCamera
+
+        cam = settings.camera
+        if not cam.cti_file:
+            raise SettingsError(
+                'camera.cti_file: measurement = "sweep" needs the GenTL producer of the camera'
+            )
+        camera = GenICamCamera(cam.cti_file, device=cam.device, exposure_us=cam.exposure_us)
     from drivers.gantry import ModbusGantry, SoftLimits
     from drivers.laser_head import SerialLaserHead, SerialLaserSettings
     from drivers.modbus import ModbusTiming
@@ -96,6 +107,7 @@ def hardware_from_settings(settings: CellSettings) -> CellHardware:
         laser=SerialLaserHead(
             SerialLaserSettings(las.port, baudrate=las.baudrate, latency_s=las.latency_s)
         ),
+        camera=camera,
     )
 
 
@@ -132,40 +144,51 @@ class BodyLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        has_body = False
         for name, value in scope.get("headers", []):
-            if name == b"content-length":
+            if name == b"transfer-encoding":
+                has_body = True
+            elif name == b"content-length":
                 try:
-                    too_big = int(value) > self.max_bytes
+                    declared = int(value)
                 except ValueError:
-                    too_big = True
-                if too_big:
+                    declared = self.max_bytes + 1
+                if declared > self.max_bytes:
                     await self._reject(scope, receive, send)
                     return
+                has_body = has_body or declared > 0
+        if not has_body:  # GET /status and the like: untouched
+            await self.app(scope, receive, send)
+            return
+        # Read the (small) body here, before the app: an exception raised from inside the
+        # app's receive would reach FastAPI wrapped (a 400), not as a 413.
+        chunks: list[bytes] = []
         seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunks.append(message.get("body", b""))
+            seen += len(chunks[-1])
+            if seen > self.max_bytes:
+                await self._reject(scope, receive, send)
+                return
+            if not message.get("more_body", False):
+                break
+        replay: list[Message] = [{"type": "http.request", "body": b"".join(chunks)}]
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._reject(scope, receive, send)
+        async def buffered() -> Message:
+            return replay.pop() if replay else await receive()
+
+        await self.app(scope, buffered, send)
 
     async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
         response = JSONResponse(
-            {"detail": f"request body larger than {self.max_bytes} bytes"}, status_code=413
+            {"detail": f"request body larger than {self.max_bytes} bytes"},
+            status_code=413,
+            headers={**SECURITY_HEADERS, "Content-Security-Policy": CSP},  # outside that middleware
         )
         await response(scope, receive, send)
-
-
-class _TooLarge(Exception):
-    pass
 
 
 def create_app(
@@ -183,7 +206,8 @@ def create_app(
     ``settings.measurement == "sweep"`` a :class:`~cellctl.sequencer.sweep.SweepSequencer` on
     ``hardware.camera``). ``sensor``: the sweep cycle's sensor calibration (None: the active
     calibration's ``"sensor"`` section). ``sweep_plan``: SweepSequencer's sweep-plan keywords
-    (mm: ``flange_step_mm``, ``pad_step_mm`` ...; None: its defaults). A sweep service without
+    (mm: ``flange_step_mm``, ``pad_step_mm`` ...; None: ``settings.sweep_keywords()``, the
+    ``[sweep]`` plan and ``camera.grab_timeout_s``). A sweep service without
     a camera or a sensor calibration refuses to start with a SettingsError."""
 
     @contextlib.asynccontextmanager
@@ -215,6 +239,9 @@ def create_app(
         aborted = await asyncio.to_thread(store.abort_running, "service restarted mid-cycle")
         if aborted:
             log.warning("interrupted cycles aborted", cycle_ids=aborted)
+        # Golden runs cut short end aborted; an activated golden proposal is active again
+        # (docs/rest-api.md, "Golden history and restarts").
+        cal = await calibration_routes.on_startup(app, store, cal)
         workers = settings.evaluation_workers
         if sweep:  # 0 stays "in threads", but two of them
             workers = 0 if workers == 0 else max(workers, SWEEP_WORKERS)
@@ -250,7 +277,7 @@ def create_app(
                 hw.camera,
                 sensor=sensor_cal,
                 **common,
-                **dict(sweep_plan or {}),
+                **dict(sweep_plan if sweep_plan is not None else settings.sweep_keywords()),
             )
         else:
             sequencer = Sequencer(hw.gantry, hw.scara, hw.laser, **common)
@@ -261,9 +288,15 @@ def create_app(
             hub=hub,
             metrics=metrics,
             provenance=make_provenance(program, cal),
+            program=program,
+            hardware=hw,
+            measurement=settings.measurement,
+            alarms=app.state.alarms,
         )
+        app.state.alarms.attach(hub)
         holder["c"] = controller
         app.state.controller = controller
+        app.state.runtime_config.apply(sequencer)  # settings.uncertain_policy
         app.state.store = store
         app.state.hub = hub
         app.state.hardware = hw
@@ -271,6 +304,10 @@ def create_app(
             asyncio.create_task(controller.supervise(), name="sequencer"),
             asyncio.create_task(controller.heartbeat_loop(), name="heartbeat"),
         ]
+        # The gantry PLC's reset-request bit resets the cell like POST /reset.
+        plc_reset_task = plc_reset.start_watcher(controller, hw.gantry, store)
+        if plc_reset_task is not None:
+            tasks.append(plc_reset_task)
         log.info(
             "service started",
             program=program.name,
@@ -309,6 +346,8 @@ def create_app(
     app.state.tokens = TokenTable(settings.tokens)
     app.state.metrics = ServiceMetrics()
     app.state.golden_runs = calibration_routes.GoldenRuns()
+    app.state.runtime_config = RuntimeConfig.from_settings(settings)
+    app.state.alarms = AlarmBook()  # in memory; publishes on the hub once the lifespan runs
 
     @app.middleware("http")
     async def security_headers(
@@ -324,7 +363,9 @@ def create_app(
 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
-    for module in (health, status, cycles, results, events, calibration_routes):
+    for module in (health, status, cycles, results, events, calibration_routes, session, cell):
+        app.include_router(module.router, prefix=API_PREFIX)
+    for module in (spc, alarm_routes, config_routes):
         app.include_router(module.router, prefix=API_PREFIX)
     if settings.simulation:
         from cellctl.service import sim_routes
@@ -346,4 +387,5 @@ def create_app(
     # The HMI's scripts and styles: vendored files only, no CDN (the cell has no internet).
     app.mount("/static", StaticFiles(directory=str(static_dir)), name="static")
 
+    install_openapi_errors(app)  # 401/403/413/422 answers in the OpenAPI document
     return app

@@ -20,23 +20,60 @@ def _port(text: str) -> int:
     return value
 
 
+def check_startup_files(program: str, calibration: str | None, measurement: str) -> None:
+    """Load the part program and the calibration the service is configured with, before
+    anything else is touched (hardware links, the database: no file, migration or row is
+    created), so that a bad file is refused with one line naming it instead of a failed
+    start-up deep inside the server. Raises the loader's :class:`CellctlError`."""
+    from cellctl.calibration.calfile import load_calibration
+    from cellctl.evaluation.program import load_program
+    from cellctl.service.settings import SettingsError
+
+    load_program(program)
+    cal = load_calibration(calibration) if calibration else None
+    if measurement == "sweep":
+        from cellctl.vision.sensor_calibration import sensor_calibration_of
+
+        if cal is None or sensor_calibration_of(cal) is None:
+            raise SettingsError(
+                'measurement = "sweep" needs a sensor calibration: '
+                + (
+                    "no calibration is configured"
+                    if cal is None
+                    else f"calibration {calibration!r} has no 'sensor' section"
+                )
+            )
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from cellctl.errors import CellctlError
     from cellctl.service.runner import main_serve
+    from cellctl.service.settings import load_settings
 
     overrides = {} if args.port is None else {"port": args.port}
     try:
+        settings = load_settings(args.config, **overrides)
+        check_startup_files(settings.program, settings.calibration, settings.measurement)
         return main_serve(args.config, **overrides)
     except CellctlError as exc:
-        print(f"cellctl serve: error: {exc}", file=sys.stderr)
+        print(f"cellctl serve: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from cellctl.errors import CellctlError
+    from cellctl.evaluation.program import load_program
     from cellctl.service.runner import main_sim
+    from cellctl.service.settings import sim_settings
 
     try:
+        # The simulation computes its own calibrations; the part program (CELLCTL_PROGRAM)
+        # is checked before the simulated hardware and the database are touched.
+        load_program(sim_settings(db_url=str(args.db)).program)
         return main_sim(
             port=args.port,
             db=args.db,
@@ -45,7 +82,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             measurement=args.measurement,
         )
     except CellctlError as exc:
-        print(f"cellctl sim: error: {exc}", file=sys.stderr)
+        print(f"cellctl sim: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
 
 

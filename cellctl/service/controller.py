@@ -19,7 +19,7 @@ import time
 import uuid
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -27,12 +27,20 @@ from cellctl.persistence.errors import PersistenceError
 from cellctl.persistence.store import CycleRecord, ResultStore
 from cellctl.sequencer.faults import FaultCode, ResetRefused, fault_from_exception
 from cellctl.sequencer.state import CellState
+from cellctl.service.alarms import AlarmBook
 from cellctl.service.events import EventHub
 from cellctl.service.metrics import ServiceMetrics
+from drivers.base import LinkState
+
+if TYPE_CHECKING:
+    from cellctl.evaluation.program import PartProgram
 
 log = structlog.get_logger("cellctl.service")
 
 HEARTBEAT_PERIOD_S = 0.25
+HEARTBEAT_EVENT_TICKS = 4  # a heartbeat event once a second
+LINK_NAMES = ("plc", "scara", "laser", "camera")
+ABSENT = "absent"
 FAULT_TEXT_MAX = 200  # keeps /status well under 600 bytes with 36-char ids
 ID_MAX = 64
 RESTART_DELAY_S = 1.0
@@ -83,6 +91,10 @@ class CellController:
         metrics: ServiceMetrics,
         provenance: dict[str, Any],
         connect: Callable[[], Any] | None = None,
+        program: PartProgram | None = None,
+        hardware: Any = None,
+        measurement: str = "point",
+        alarms: AlarmBook | None = None,
     ):
         self.store = store
         self.sequencer = sequencer
@@ -90,7 +102,13 @@ class CellController:
         self.metrics = metrics
         self.provenance = provenance
         self._connect = connect
+        self.program = program
+        self.measurement = measurement
+        self.alarms = alarms
+        self._hardware = hardware
         self.heartbeat = 0
+        self._step: dict[str, Any] | None = None
+        self._links: dict[str, str] = self.sample_links()
         self._commands: asyncio.Queue[_Command] = asyncio.Queue(maxsize=1)
         self._current: _Current | None = None
         self._resetting = False
@@ -153,6 +171,8 @@ class CellController:
         data = {k: v for k, v in event.items() if k not in _WITHHELD}
         if self._current is not None:
             data.setdefault("cycle_id", self._current.cycle_id)
+        if data.get("type") == "step":
+            self._step = {k: data.get(k) for k in ("cycle_id", "step", "index", "total")}
         self.hub.publish("step", data)
         self._publish_status()
 
@@ -247,12 +267,79 @@ class CellController:
     # ------------------------------------------------------------------ tasks
 
     async def heartbeat_loop(self) -> None:
-        """Increments the heartbeat every :data:`HEARTBEAT_PERIOD_S` (>= once a second)."""
+        """Increments the heartbeat every :data:`HEARTBEAT_PERIOD_S` (>= once a second); every
+        :data:`HEARTBEAT_EVENT_TICKS` ticks (1 s) publishes a ``heartbeat`` event. Samples the
+        link states every tick (attribute reads, no I/O) and publishes ``links`` on change."""
         while True:
             await asyncio.sleep(HEARTBEAT_PERIOD_S)
             self.heartbeat += 1
             self.metrics.heartbeat.set(self.heartbeat)
             self.metrics.event_subscribers.set(self.hub.subscribers)
+            if self.heartbeat % HEARTBEAT_EVENT_TICKS == 0:
+                self.hub.publish("heartbeat", {"heartbeat": self.heartbeat})
+            try:
+                links = self.sample_links()
+            except Exception:  # a display path: never stop the heartbeat
+                log.exception("link sampling failed")
+                continue
+            if links != self._links:
+                self._links = links
+                log.info("link states changed", **links)
+                self.hub.publish("links", dict(links))
+
+    # ------------------------------------------------------------------ HMI view
+
+    def sample_links(self) -> dict[str, str]:
+        """The link state of each device now, read from the drivers' own state (no I/O):
+        ``{"plc", "scara", "laser", "camera"}`` -> a :class:`~drivers.base.LinkState` value
+        or ``"absent"`` (no such device: the camera on a point-measuring cell)."""
+        hw = self._hardware
+        if hw is None:
+            return dict.fromkeys(LINK_NAMES, ABSENT)
+        camera = getattr(hw, "camera", None) if self.measurement == "sweep" else None
+        return {
+            "plc": link_state_of(getattr(hw, "gantry", None)),
+            "scara": link_state_of(getattr(hw, "scara", None)),
+            "laser": link_state_of(getattr(hw, "laser", None)),
+            "camera": link_state_of(camera),
+        }
+
+    def links(self) -> dict[str, str]:
+        """The link states as last sampled (at most :data:`HEARTBEAT_PERIOD_S` old)."""
+        return dict(self._links)
+
+    def step(self) -> dict[str, Any] | None:
+        """The running cycle's step ``{"cycle_id", "step", "index", "total"}`` from the
+        sequencer's last step event, or None between cycles."""
+        if self._current is None or self._step is None:
+            return None
+        if self._step.get("cycle_id") != self._current.cycle_id:
+            return None
+        return dict(self._step)
+
+    def cell(self) -> dict[str, Any]:
+        """The HMI's detailed live view (``GET /api/v1/cell``; not the PLC's status)."""
+        status = self.status()
+        provenance = self.provenance or {}
+        cal = provenance.get("calibration")
+        program = provenance.get("program") or {}
+        return {
+            "state": status["state"],
+            "ready": status["ready"],
+            "cycle_id": status["cycle_id"],
+            "part_id": status["part_id"],
+            "fault_code": status["fault_code"],
+            "fault_text": status["fault_text"],
+            "heartbeat": status["heartbeat"],
+            "step": self.step(),
+            "links": self.links(),
+            "calibration": None
+            if not cal
+            else {"name": cal.get("name"), "checksum": cal.get("checksum")},
+            "program": {"name": program.get("name"), "version": program.get("version")},
+            "measurement": self.measurement,
+            "alarms": [] if self.alarms is None else self.alarms.active(),
+        }
 
     async def supervise(self) -> None:
         """The one sequencer task: restarted after an unexpected crash (logged)."""
@@ -311,6 +398,7 @@ class CellController:
             log.exception("job failed", cycle_id=cur.cycle_id, label=cur.part_id)
         finally:
             self._current = None
+            self._step = None
 
     async def _do_cycle(self, command: _Command) -> None:
         cur = self._current
@@ -329,6 +417,7 @@ class CellController:
             if record is not None:
                 self._last = record
             self._current = None
+            self._step = None
         self.metrics.cycle_seconds.observe(time.monotonic() - cur.started)
         if record is not None:
             self.metrics.cycles.labels(state=record.state, decision=str(record.decision)).inc()
@@ -420,3 +509,23 @@ def _result_event(record: CycleRecord) -> dict[str, Any]:
         "fault_code": record.fault_code,
         "fault_text": record.fault_text,
     }
+
+
+def link_state_of(device: Any) -> str:
+    """A device's link state from its driver, without I/O: the Modbus drivers'
+    ``link_state``, the laser head's ``link``, a camera's ``connected``; ``"absent"`` for
+    None. A driver that reports none of these is taken as connected (it has no link to lose,
+    e.g. an in-process device)."""
+    if device is None:
+        return ABSENT
+    for name in ("link_state", "link"):
+        value = getattr(device, name, None)
+        if isinstance(value, LinkState):
+            return value.value
+        state = getattr(value, "state", None)  # a ModbusLink object
+        if isinstance(state, LinkState):
+            return state.value
+    connected = getattr(device, "connected", None)
+    if isinstance(connected, bool):
+        return LinkState.CONNECTED.value if connected else LinkState.DISCONNECTED.value
+    return LinkState.CONNECTED.value

@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterable
 from typing import Any
 
 QUEUE_LENGTH = 256
@@ -43,9 +43,14 @@ class EventHub:
         """End every stream (service shutdown)."""
         self._closed.set()
 
-    async def stream(self, first: Callable[[], dict[str, Any]] | None = None) -> AsyncIterator[str]:
-        """SSE text frames for one client: ``first()`` as a ``status`` event, then live events,
-        a comment line every :data:`KEEPALIVE_S` seconds of silence."""
+    async def stream(
+        self,
+        first: Callable[[], dict[str, Any]] | None = None,
+        then: Callable[[], Iterable[tuple[str, dict[str, Any]]]] | None = None,
+    ) -> AsyncIterator[str]:
+        """SSE text frames for one client: ``first()`` as a ``status`` event, then the
+        ``(kind, data)`` events of ``then()`` (e.g. the link states), then live events, a
+        comment line every :data:`KEEPALIVE_S` seconds of silence."""
         queue: asyncio.Queue[tuple[int, str, dict[str, Any]]] = asyncio.Queue(QUEUE_LENGTH)
         self._subscribers.add(queue)
         closed = asyncio.ensure_future(self._closed.wait())
@@ -53,6 +58,9 @@ class EventHub:
             yield "retry: 2000\n\n"
             if first is not None:
                 yield format_sse(self._seq, "status", first())
+            if then is not None:
+                for kind, data in then():
+                    yield format_sse(self._seq, kind, data)
             while not self._closed.is_set():
                 get = asyncio.ensure_future(queue.get())
                 done, _ = await asyncio.wait(

@@ -15,7 +15,7 @@ import ipaddress
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, SecretStr, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -75,6 +75,83 @@ class LaserEndpoint(BaseModel):
     latency_s: float = Field(default=0.002, ge=0)
 
 
+GENTL_SUFFIX = ".cti"
+
+
+class CameraSettings(BaseModel):
+    """The laser head's CCD camera for ``measurement = "sweep"`` on a real cell: a GenICam
+    device through a GenTL producer (:class:`drivers.camera.GenICamCamera`, optional package
+    ``harvesters``). ``cti_file``: the producer's ``.cti`` path (required for sweep outside
+    simulation; checked for existence when the camera connects). ``device``: serial number
+    (string) or index (integer) among the producer's devices. ``exposure_us``: exposure set at
+    connect (us; 0 = keep the camera's own), within ``exposure_min_us``..``exposure_max_us``
+    (the range this head's optics are qualified for). ``grab_timeout_s``: one frame (s)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cti_file: str = ""
+    device: int | str = 0
+    exposure_us: int = Field(default=0, ge=0)
+    exposure_min_us: int = Field(default=10, ge=1)
+    exposure_max_us: int = Field(default=100_000, ge=1)
+    grab_timeout_s: float = Field(default=2.0, gt=0, le=60)
+
+    @model_validator(mode="after")
+    def _check(self) -> CameraSettings:
+        cti = self.cti_file.strip()
+        if cti != self.cti_file:
+            raise ValueError(f"cti_file {self.cti_file!r} has blanks around the path")
+        if cti and not cti.lower().endswith(GENTL_SUFFIX):
+            raise ValueError(f"cti_file {cti!r} is not a GenTL producer (a {GENTL_SUFFIX} file)")
+        for name, value in (("cti_file", cti), ("device", str(self.device))):
+            if PLACEHOLDER_TOKEN_MARK in value:
+                raise ValueError(f"{name} still holds the example's placeholder: {value!r}")
+        if isinstance(self.device, int) and self.device < 0:
+            raise ValueError(f"device index must be >= 0, got {self.device}")
+        if isinstance(self.device, str) and (not self.device or self.device != self.device.strip()):
+            raise ValueError(f"device serial number {self.device!r} is empty or has blanks")
+        if self.exposure_min_us > self.exposure_max_us:
+            raise ValueError(
+                f"exposure_min_us {self.exposure_min_us} is above exposure_max_us "
+                f"{self.exposure_max_us}"
+            )
+        if self.exposure_us and not (
+            self.exposure_min_us <= self.exposure_us <= self.exposure_max_us
+        ):
+            raise ValueError(
+                f"exposure_us {self.exposure_us} is outside exposure_min_us..exposure_max_us "
+                f"({self.exposure_min_us}..{self.exposure_max_us}); 0 keeps the camera's own"
+            )
+        return self
+
+
+class SweepSettings(BaseModel):
+    """The sweep plan of ``measurement = "sweep"`` (SweepSequencer's keywords; mm): the stripe
+    is stepped ``*_step_mm`` apart over +-``*_half_span_mm`` about each program pose (flanges:
+    across the hole; pads: two crossed sweeps). ``saturated_limit``: the largest fraction of a
+    feature's stripe columns that may be saturated before the reading is refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    flange_half_span_mm: float = Field(default=11.5, gt=0, le=100)
+    flange_step_mm: float = Field(default=1.5, gt=0, le=50)
+    pad_half_span_mm: float = Field(default=15.0, gt=0, le=100)
+    pad_step_mm: float = Field(default=3.0, gt=0, le=50)
+    saturated_limit: float = Field(default=0.5, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> SweepSettings:
+        for what in ("flange", "pad"):
+            half = getattr(self, f"{what}_half_span_mm")
+            step = getattr(self, f"{what}_step_mm")
+            if step > 2 * half:
+                raise ValueError(
+                    f"{what}_step_mm {step} is wider than the sweep (2 x {what}_half_span_mm "
+                    f"= {2 * half}): at least two stripes are needed across the feature"
+                )
+        return self
+
+
 class CellSettings(BaseSettings):
     """Every setting of ``cellctl serve`` / ``cellctl sim`` (deploy/cell.toml explains them)."""
 
@@ -98,6 +175,8 @@ class CellSettings(BaseSettings):
     gantry: GantryEndpoint = Field(default_factory=GantryEndpoint)
     scara: ScaraEndpoint = Field(default_factory=ScaraEndpoint)
     laser: LaserEndpoint = Field(default_factory=LaserEndpoint)
+    camera: CameraSettings = Field(default_factory=CameraSettings)
+    sweep: SweepSettings = Field(default_factory=SweepSettings)
 
     @classmethod
     def settings_customise_sources(
@@ -126,6 +205,11 @@ class CellSettings(BaseSettings):
                 f"host {self.host!r} binds beyond loopback but no tokens are configured: "
                 "anyone on the network could trigger cycles; add [[tokens]] or bind 127.0.0.1"
             )
+        if self.measurement == "sweep" and not self.simulation and not self.camera.cti_file:
+            raise ValueError(
+                'camera.cti_file: measurement = "sweep" needs the head\'s camera: give the '
+                "path of its GenTL producer (.cti file of the camera vendor's SDK)"
+            )
         if not self.simulation:
             for t in self.tokens:
                 value = t.token.get_secret_value()
@@ -144,6 +228,11 @@ class CellSettings(BaseSettings):
                         f"tokens: {t.name!r} is shorter than {MIN_TOKEN_LENGTH} characters"
                     )
         return self
+
+    def sweep_keywords(self) -> dict[str, float]:
+        """The sweep cycle's keywords (:class:`~cellctl.sequencer.sweep.SweepSequencer`): the
+        plan of ``[sweep]`` and the camera's grab timeout."""
+        return {**self.sweep.model_dump(), "grab_timeout_s": self.camera.grab_timeout_s}
 
     def token_for_role(self, role: RoleName) -> str | None:
         """The first token of ``role`` (for printing the simulation's tokens)."""

@@ -39,6 +39,10 @@ from drivers.sim.targets import (
 from drivers.sim.world import Load, World
 from drivers.sim.world import Placement as WorldPlacement
 
+SIM_CALIBRATION_CREATED_AT = "2026-01-01T00:00:00Z"
+"""``created_at`` of :func:`calibrate_sim_world`'s calibrations (they depend only on the world and
+the seed, not on when they are computed)."""
+
 #: Golden-sample placements on the bed: shift x, y (mm) and turn about z (deg) from the fixture.
 GOLDEN_PLACEMENTS: tuple[tuple[float, float, float], ...] = (
     (0, 0, 0),
@@ -62,8 +66,14 @@ def calibrate_sim_world(world: World, seed: int = 0) -> Calibration:
         raw = world.raw_measurements(Load(world.golden, where), rng)
         placements.append(Placement.from_points(raw, world.golden.reference_mm()))
     result = calibrate_gantry(placements, sensor_noise_mm=max(world.sensor_noise_mm, 1e-3))
+    # A pure function of (world, seed): a fixed created_at gives it a stable checksum, so a
+    # golden proposal activated on it is restored when `cellctl sim` restarts on the same
+    # database (docs/rest-api.md, "Golden history and restarts").
     return calibration_from_result(
-        result, f"sim-world-{world.seed}", {"simulation": "golden sample, 5 placements"}
+        result,
+        f"sim-world-{world.seed}",
+        {"simulation": "golden sample, 5 placements", "seed": seed},
+        created_at=SIM_CALIBRATION_CREATED_AT,
     )
 
 

@@ -7,6 +7,9 @@ through the same least-squares rigid fit of the flange points onto their nominal
 same sum of squares) and the same lower-arm construction
 (:func:`~cellctl.geometry.circle.lower_arm_point`). ``POST /sim/part``, ``POST /sim/faults``,
 ``DELETE /sim/faults`` change the simulated hardware (role plc or above).
+``POST /sim/reset-button`` presses the line's reset push-button wired to the simulated gantry
+PLC (it latches RESET_REQUEST; the service's watcher, :mod:`cellctl.service.plc_reset`, takes
+it like ``POST /reset``).
 """
 
 from __future__ import annotations
@@ -108,7 +111,10 @@ async def load_part(body: PartRequest, _: Plc, sim: Sim) -> dict[str, Any]:
 
 class FaultRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    fault: str = Field(description=f"one of {', '.join(FAULT_NAMES)}")
+    fault: str = Field(
+        description=f"one of {', '.join(FAULT_NAMES)}",
+        json_schema_extra={"enum": list(FAULT_NAMES)},  # the route names an unknown one (422)
+    )
 
 
 @router.post("/faults")
@@ -126,3 +132,11 @@ async def clear_faults(_: Plc, sim: Sim) -> dict[str, Any]:
     """Clear every injected fault."""
     sim.faults.clear()
     return {"active": sorted(sim.faults.snapshot())}
+
+
+@router.post("/reset-button")
+async def press_reset_button(_: Plc, sim: Sim) -> dict[str, Any]:
+    """Press the reset push-button on the simulated gantry PLC: ``{"reset_request": true}``
+    (latched until the service acknowledges it; poll /status for the reset's effect)."""
+    sim.press_reset_button()
+    return {"reset_request": sim.plc.reset_requested}

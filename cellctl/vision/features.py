@@ -27,6 +27,7 @@ Too few usable points raise :class:`FeatureMeasurementError`, never a number.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -36,7 +37,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from cellctl.errors import FeatureMeasurementError
+from cellctl.errors import FeatureMeasurementError, GeometryError
+from cellctl.vision.stripe import FrameError
 from cellctl.vision.triangulation import SensorModel
 
 FloatArray = NDArray[np.float64]
@@ -79,6 +81,32 @@ class StripeScan:
     r_deg: float = 0.0
     index: NDArray[np.intp] | None = None
     rows: bool = False
+    frame_shape: tuple[int, int] | None = None  # (height, width) px of the frame, if known
+
+    def __post_init__(self) -> None:
+        # Checked once per frame (O(1) but for one finiteness test of three readings): a scan
+        # with mismatched arrays or non-finite axis readings would give points in the wrong
+        # place rather than an error.
+        pos = np.asarray(self.position_px)
+        valid = np.asarray(self.valid)
+        if pos.ndim != 1:
+            raise FrameError(f"stripe scan: position_px must be 1-D, got shape {pos.shape}")
+        if valid.shape != pos.shape:
+            raise FrameError(
+                f"stripe scan: valid has shape {valid.shape}, position_px {pos.shape}"
+            )
+        if self.index is not None and np.shape(self.index) != pos.shape:
+            raise FrameError(
+                f"stripe scan: index has shape {np.shape(self.index)}, position_px {pos.shape}"
+            )
+        readings = np.asarray(self.readings_mm, dtype=np.float64)
+        if readings.shape != (3,) or not np.all(np.isfinite(readings)):
+            raise GeometryError(
+                f"stripe scan: readings_mm must be three finite axis readings (x, y, z) mm, "
+                f"got {readings.tolist()}"
+            )
+        if not math.isfinite(self.r_deg):
+            raise GeometryError(f"stripe scan: r_deg must be finite, got {self.r_deg!r}")
 
     @classmethod
     def from_stripe(
@@ -87,10 +115,11 @@ class StripeScan:
         return cls(
             np.asarray(stripe.position, dtype=np.float64),
             np.asarray(stripe.valid, dtype=bool),
-            np.asarray(readings_mm, dtype=np.float64).reshape(3),
+            np.asarray(readings_mm, dtype=np.float64).ravel(),
             float(r_deg),
             np.asarray(stripe.index),
             bool(stripe.rows),
+            getattr(stripe, "frame_shape", None),
         )
 
 
@@ -191,6 +220,7 @@ def _triangulate_scans(
             scan.r_deg,
             rows=scan.rows,
             index=scan.index,
+            frame_shape=scan.frame_shape,
         )
         ok = valid & np.all(np.isfinite(pts), axis=1)
         counts["no_intersection"] += int(np.count_nonzero(valid & ~ok))

@@ -33,6 +33,7 @@ per-sample work is float32, and columns whose maximum is unique skip the run mac
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -83,22 +84,42 @@ class StripeResult:
     valid: NDArray[np.bool_]
     noise_dn: float
     rows: bool
+    frame_shape: tuple[int, int] | None = None
+    """(height, width) of the full frame the stripe came from (px), so that a frame of another
+    size than the camera was calibrated for can be refused (None: not known)."""
 
 
 def _check_frame(
     frame: NDArray[np.generic],
     roi: tuple[int, int, int, int] | None,
 ) -> NDArray[np.unsignedinteger]:
-    arr = np.asarray(frame)
+    # O(1) checks only (shape, dtype, flags): the extractor is benchmarked per frame.
+    if not isinstance(frame, np.ndarray):
+        raise FrameError(f"frame must be a numpy array (H, W), got {type(frame).__name__}")
+    arr = frame
+    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+        raise FrameError(
+            f"frame is a {arr.shape[2]}-channel colour image {arr.shape}: the stripe extractor "
+            "needs a 2-D grey image (H, W) from the camera"
+        )
     if arr.ndim != 2:
         raise FrameError(f"frame must be a 2-D grey image (H, W), got shape {arr.shape}")
-    if arr.dtype not in (np.uint8, np.uint16):
-        raise FrameError(f"frame dtype must be uint8 or uint16, got {arr.dtype}")
+    if arr.dtype.kind != "u" or arr.dtype.itemsize not in (1, 2):
+        raise FrameError(
+            f"frame dtype must be uint8 or uint16 (8- or 16-bit grey), got {arr.dtype}"
+        )
+    if not arr.dtype.isnative:
+        raise FrameError(
+            f"frame dtype {arr.dtype.str} is not in this machine's byte order (swap it first: "
+            "the pixel values would be misread)"
+        )
     if arr.size == 0:
         raise FrameError(f"frame is empty (shape {arr.shape})")
     if roi is not None:
-        if len(roi) != 4:
+        if not isinstance(roi, tuple | list) or len(roi) != 4:
             raise FrameError(f"roi must be (x, y, width, height), got {roi!r}")
+        if not all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in roi):
+            raise FrameError(f"roi must hold four integers (x, y, width, height), got {roi!r}")
         x, y, w, h = (int(v) for v in roi)
         if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > arr.shape[1] or y + h > arr.shape[0]:
             raise FrameError(
@@ -384,10 +405,17 @@ def extract_stripe(
     ``saturation`` (DN): clip level, default the dtype maximum. ``smooth``: odd box length along
     the line direction (1 = none) against speckle. Raises :class:`FrameError` on bad input.
     """
-    if half_window < 1:
-        raise FrameError(f"half_window must be >= 1, got {half_window}")
-    if smooth < 1 or smooth % 2 == 0:
-        raise FrameError(f"smooth must be an odd integer >= 1, got {smooth}")
+    if isinstance(half_window, bool) or not isinstance(half_window, int) or half_window < 1:
+        raise FrameError(f"half_window must be an integer >= 1, got {half_window!r}")
+    if isinstance(smooth, bool) or not isinstance(smooth, int) or smooth < 1 or smooth % 2 == 0:
+        raise FrameError(f"smooth must be an odd integer >= 1, got {smooth!r}")
+    # NaN would silently turn every comparison false: no column valid, or no clipping seen.
+    if not (math.isfinite(threshold_sigma) and threshold_sigma >= 0):
+        raise FrameError(f"threshold_sigma must be a finite number >= 0, got {threshold_sigma!r}")
+    if not (math.isfinite(min_contrast) and min_contrast >= 0):
+        raise FrameError(f"min_contrast must be a finite number >= 0 DN, got {min_contrast!r}")
+    if saturation is not None and not (math.isfinite(saturation) and saturation > 0):
+        raise FrameError(f"saturation must be a finite level > 0 DN, got {saturation!r}")
     k = half_window + FLANK_GAP + 2
     img = _check_frame(frame, roi)
     x0, y0 = (int(roi[0]), int(roi[1])) if roi is not None else (0, 0)
@@ -473,4 +501,5 @@ def extract_stripe(
         valid=valid,
         noise_dn=noise,
         rows=rows,
+        frame_shape=(int(frame.shape[0]), int(frame.shape[1])),
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from cellctl.argtypes import int_at_least
 from cellctl.errors import InputFileError
-from cellctl.vision.stripe import StripeResult, extract_stripe
+from cellctl.vision.stripe import FrameError, StripeResult, extract_stripe
 from cellctl.vision.stripe_bench import DEFAULT_REPEAT, DEFAULT_SIZE
 
 EXIT_OK = 0
@@ -32,9 +33,21 @@ def read_grey_png(path: str) -> NDArray[np.unsignedinteger]:
     """Read an 8- or 16-bit single-channel image as stored (``IMREAD_UNCHANGED``)."""
     import cv2
 
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    # Read the bytes here and decode them: cv2.imread prints its own warning lines on stderr
+    # for a missing file, and cannot tell "missing" from "not an image".
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise StripeImageError(f"cannot read file: {exc.strerror or exc}", path=path) from exc
+    if not data:
+        raise StripeImageError("file is empty (expected a PNG image)", path=path)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise StripeImageError("cannot read the image (missing file or not an image)", path=path)
+        raise StripeImageError(
+            f"not a readable image ({len(data)} bytes: truncated, corrupt or not an image "
+            "format OpenCV decodes)",
+            path=path,
+        )
     if img.ndim != 2:
         raise StripeImageError(
             f"not a grey image: {img.shape[2]} channels (need a single-channel PNG)",
@@ -83,7 +96,10 @@ def format_stripe(result: StripeResult, path: str, width: int, height: int) -> s
 def _cmd_stripe(args: argparse.Namespace) -> int:
     frame = read_grey_png(args.frame)
     height, width = frame.shape
-    result = extract_stripe(frame, rows=args.rows)
+    try:
+        result = extract_stripe(frame, rows=args.rows)
+    except FrameError as exc:  # e.g. too small: name the file, not just the frame
+        raise StripeImageError(str(exc), path=args.frame) from exc
     if args.json:
         sys.stdout.write(json.dumps(stripe_json(result, width, height), allow_nan=False) + "\n")
     else:

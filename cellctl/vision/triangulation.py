@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from cellctl.errors import CalibrationError, GeometryError
 from cellctl.geometry.transforms import RigidTransform
+from cellctl.vision.stripe import FrameError
 
 FloatArray = NDArray[np.float64]
 
@@ -220,19 +221,59 @@ class SensorModel:
         """Sensor-frame points (N, 3) mm of stripe pixels (N, 2)."""
         return self.camera_to_sensor(self.pixels_to_camera(uv_px))
 
+    def check_frame(
+        self,
+        frame_shape: tuple[int, int] | None,
+        uv_px: FloatArray | None = None,
+    ) -> None:
+        """Refuse (:class:`~cellctl.vision.stripe.FrameError`) a frame of another size than
+        the camera was calibrated for (``frame_shape`` (height, width) px), and stripe pixels
+        ``uv_px`` (N, 2) outside the calibrated image: the intrinsics would map them to the
+        wrong rays. O(N) over the stripe, not the frame."""
+        w, h = self.intrinsics.width, self.intrinsics.height
+        if frame_shape is not None and tuple(frame_shape) != (h, w):
+            raise FrameError(
+                f"frame is {frame_shape[1]}x{frame_shape[0]} px but the sensor was calibrated "
+                f"for {w}x{h} px (wrong camera, binning or ROI setting?)"
+            )
+        if uv_px is None:
+            return
+        finite = uv_px[np.all(np.isfinite(uv_px), axis=1)]
+        if finite.size:
+            u_lo, v_lo = finite.min(axis=0)
+            u_hi, v_hi = finite.max(axis=0)
+            if u_lo < -0.5 or v_lo < -0.5 or u_hi > w - 0.5 or v_hi > h - 0.5:
+                raise FrameError(
+                    f"stripe pixels u {u_lo:.1f}..{u_hi:.1f}, v {v_lo:.1f}..{v_hi:.1f} lie "
+                    f"outside the calibrated {w}x{h} px image"
+                )
+
     def stripe_to_sensor(
-        self, position_px: ArrayLike, *, rows: bool = False, index: ArrayLike | None = None
+        self,
+        position_px: ArrayLike,
+        *,
+        rows: bool = False,
+        index: ArrayLike | None = None,
+        frame_shape: tuple[int, int] | None = None,
     ) -> FloatArray:
         """Sensor-frame points (N, 3) mm of an extracted stripe (NaN rows where invalid);
-        ``rows``/``index`` as in :func:`stripe_pixels`."""
-        return self.pixels_to_sensor(stripe_pixels(position_px, rows=rows, index=index))
+        ``rows``/``index`` as in :func:`stripe_pixels`; ``frame_shape`` (height, width) px of
+        the frame, checked against the calibrated image size when given (FrameError)."""
+        uv = stripe_pixels(position_px, rows=rows, index=index)
+        self.check_frame(frame_shape, uv)
+        return self.pixels_to_sensor(uv)
 
     def sensor_to_cell(
         self, points_sensor_mm: ArrayLike, readings_mm: ArrayLike, r_deg: float = 0.0
     ) -> FloatArray:
         """Sensor-frame points (N, 3) -> cell (readings) frame at axis readings
         ``(x, y, z)`` mm and R angle ``r_deg``: ``q + R_z(r) (R_m p_s + t_m)``."""
-        q = np.asarray(readings_mm, dtype=np.float64).reshape(3)
+        q = np.asarray(readings_mm, dtype=np.float64).ravel()
+        if q.shape != (3,) or not np.all(np.isfinite(q)) or not np.isfinite(r_deg):
+            raise GeometryError(
+                f"axis readings must be three finite values (x, y, z) mm and a finite R "
+                f"angle, got {q.tolist()}, r_deg={r_deg!r}"
+            )
         p_carriage = _apply(
             self.mount, np.asarray(points_sensor_mm, dtype=np.float64).reshape(-1, 3)
         )
@@ -248,11 +289,15 @@ class SensorModel:
         *,
         rows: bool = False,
         index: ArrayLike | None = None,
+        frame_shape: tuple[int, int] | None = None,
     ) -> FloatArray:
         """Cell (readings) frame points (N, 3) mm of an extracted stripe at a gantry pose
-        (axis readings ``(x, y, z)`` mm, R angle ``r_deg``)."""
+        (axis readings ``(x, y, z)`` mm, R angle ``r_deg``); ``frame_shape`` as in
+        :meth:`stripe_to_sensor`."""
         return self.sensor_to_cell(
-            self.stripe_to_sensor(position_px, rows=rows, index=index), readings_mm, r_deg
+            self.stripe_to_sensor(position_px, rows=rows, index=index, frame_shape=frame_shape),
+            readings_mm,
+            r_deg,
         )
 
     def camera_to_carriage(self) -> RigidTransform:

@@ -9,6 +9,7 @@ separated by blanks; blank lines and lines starting with ``#`` are ignored.
 ``clear [NAME]``    clear fault NAME, or every fault
 ``part [SEED]``     load a new part (seeded, or the next seed of the hardware's own stream)
 ``golden``          load the golden sample
+``reset-button``    press the line's reset push-button (the gantry PLC latches RESET_REQUEST)
 ``truth``           the current load's truth (:meth:`LoadTruth.to_json`)
 ``status``          faults, load, true axis and SCARA state (:meth:`SimHardware.status`)
 ``time-scale F``    motion runs F times faster than real time from now on
@@ -33,6 +34,7 @@ COMMANDS: dict[str, str] = {
     "clear": "clear [NAME]: clear one fault, or all",
     "part": "part [SEED]: load a new part",
     "golden": "golden: load the golden sample",
+    "reset-button": "reset-button: press the line's reset push-button (PLC RESET_REQUEST)",
     "truth": "truth: the current load's true points and ideal raw readings",
     "status": "status: faults, load, axes, SCARA, laser",
     "time-scale": "time-scale F: run motion F times faster than real time",
@@ -95,6 +97,10 @@ def _run(hw: SimHardware, verb: str, words: list[str]) -> dict[str, Any]:
         _arity(words, 0, 0)
         hw.load_golden()
         return {"load": hw.status()["load"]}
+    if verb == "reset-button":
+        _arity(words, 0, 0)
+        hw.press_reset_button()
+        return {"reset_request": hw.plc.reset_requested}
     if verb == "truth":
         _arity(words, 0, 0)
         return {"truth": hw.truth().to_json()}

@@ -654,6 +654,12 @@ class SimHardware:
             noise = float(self._noise_rng.normal(0.0, self.world.sensor_noise_mm))
         return float(self.sensor.laser_origin_mm[2] - seen[1][2] + noise)
 
+    def press_reset_button(self) -> None:
+        """Press the line's reset push-button wired to the gantry PLC: the PLC latches
+        RESET_REQUEST (status register 22, bit 0) until the host acknowledges it
+        (docs/plc-register-map.md, section 2.3)."""
+        self.plc.press_reset_button()
+
     def status(self) -> dict[str, Any]:
         """A JSON-friendly snapshot: active faults, the load, true gantry and SCARA state,
         the laser head's state, the world's seed and sensor noise, the time scale."""
@@ -671,6 +677,7 @@ class SimHardware:
                 "z_mm": round(g.z_mm, 6),
                 "r_deg": round(g.r_deg, 6),
                 "moving": self.plc.is_moving(),
+                "reset_request": self.plc.reset_requested,
             },
             "scara": {
                 "joints": [round(j, 6) for j in self.scara.truth()],

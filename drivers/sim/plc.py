@@ -23,16 +23,24 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
+from pymodbus.simulator import DataType, SimData
+
 from drivers.base import GantryPosition
 from drivers.gantry import (
     GANTRY_ALARMS,
     GANTRY_DEVICE_ID,
     GANTRY_MAP_ID,
+    RESET_ACK_ADDRESS,
     GantryFrame,
     SoftLimits,
     encode_gantry_status,
 )
-from drivers.modbus import COUNTS_PER_UNIT, Command, Reason, StatusHeader
+from drivers.modbus import (
+    COUNTS_PER_UNIT,
+    Command,
+    Reason,
+    StatusHeader,
+)
 from drivers.sim.faults import FaultInjector
 from drivers.sim.modbus_server import FloatArray, SimMotionController
 from drivers.sim.motion import AxisLimits
@@ -107,6 +115,33 @@ class SimPlc(SimMotionController):
         self.skew_static_mm = skew_static_mm
         self.skew_lag_s = skew_lag_s
         self.skew_alarm_mm = skew_alarm_mm
+        self._reset_request = False
+        self.reset_presses = 0
+        """Presses of the reset push-button (:meth:`press_reset_button`)."""
+        self.reset_acks = 0
+        """RESET_ACK writes of 1 the PLC received."""
+
+    # -- the reset-request input (REQUESTS bit 0, RESET_ACK) -----------------------------
+
+    def _simdata(self) -> list[SimData]:
+        # The common areas, with the command block extended by RESET_ACK (112).
+        areas = super()._simdata()
+        return [
+            *areas,
+            SimData(RESET_ACK_ADDRESS, count=1, datatype=DataType.REGISTERS),
+        ]
+
+    def _write_locked(self, now: float, address: int, values: list[int]) -> None:
+        super()._write_locked(now, address, values)
+        offset = RESET_ACK_ADDRESS - address
+        if 0 <= offset < len(values) and values[offset] == 1:
+            # The PLC program clears its latch in the scan that sees the acknowledgement.
+            self._reset_request = False
+            self.reset_acks += 1
+
+    def _images_locked(self, now: float) -> Sequence[tuple[int, list[int]]]:
+        # RESET_ACK reads back 0: the acknowledgement is consumed when it is written.
+        return (*super()._images_locked(now), (RESET_ACK_ADDRESS, [0]))
 
     def _move_target(self, code: Command, targets: FloatArray, pose_no: int) -> FloatArray | Reason:
         if code != Command.MOVE_ABS:
@@ -126,7 +161,8 @@ class SimPlc(SimMotionController):
         x1 = round((p[0] - 0.5 * skew) * COUNTS_PER_UNIT)
         x2 = round((p[0] + 0.5 * skew) * COUNTS_PER_UNIT)
         y, z, r = (round(val * COUNTS_PER_UNIT) for val in p[1:])
-        return encode_gantry_status(GantryFrame(header, x1, x2, y, z, r, x2 - x1))
+        frame = GantryFrame(header, x1, x2, y, z, r, x2 - x1, self._reset_request)
+        return encode_gantry_status(frame)
 
     # -- test knobs (thread-safe) --------------------------------------------------------
 
@@ -137,6 +173,20 @@ class SimPlc(SimMotionController):
             skew = self._skew(v)
             x, y, z, r = (float(val) for val in p)
             return GantryPosition(x - 0.5 * skew, x + 0.5 * skew, y, z, r)
+
+    def press_reset_button(self) -> None:
+        """Press the line's reset push-button (a rising edge of the PLC's reset input): the PLC
+        latches RESET_REQUEST until the host writes RESET_ACK. Presses while it is latched add
+        nothing (one request)."""
+        with self._lock:
+            self._reset_request = True
+            self.reset_presses += 1
+
+    @property
+    def reset_requested(self) -> bool:
+        """True while RESET_REQUEST is latched (not acknowledged yet)."""
+        with self._lock:
+            return self._reset_request
 
     def set_skew(self, static_mm: float) -> None:
         """Set the static X2 - X1 skew (mm), e.g. a slipping belt on one side."""

@@ -18,6 +18,7 @@ from sqlalchemy.engine import Engine
 
 from cellctl.persistence.db import make_engine, upgrade
 from cellctl.persistence.store import ResultStore
+from cellctl.persistence.tables import metadata
 
 PG_ENV = "CELLCTL_TEST_POSTGRES_URL"
 
@@ -47,7 +48,8 @@ def postgres_url() -> str:
 def reset_postgres(url: str) -> None:
     engine = make_engine(url)
     with engine.begin() as conn:
-        conn.execute(sa.text("DROP TABLE IF EXISTS cycles, audit_log, alembic_version CASCADE"))
+        tables = ", ".join([*metadata.tables, "alembic_version"])  # every table of the schema
+        conn.execute(sa.text(f"DROP TABLE IF EXISTS {tables} CASCADE"))
     engine.dispose()
 
 

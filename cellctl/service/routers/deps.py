@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import re
+from datetime import datetime
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
+from pydantic import BeforeValidator
 
 from cellctl.persistence.store import ResultStore
+from cellctl.service.alarms import AlarmBook
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
 
@@ -26,6 +30,27 @@ def _hub(request: Request) -> EventHub:
     return hub
 
 
+def _alarms(request: Request) -> AlarmBook:
+    alarms: AlarmBook = request.app.state.alarms
+    return alarms
+
+
 Controller = Annotated[CellController, Depends(_controller)]
 Store = Annotated[ResultStore, Depends(_store)]
 Hub = Annotated[EventHub, Depends(_hub)]
+Alarms = Annotated[AlarmBook, Depends(_alarms)]
+
+_ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}")
+
+
+def _iso_8601(value: Any) -> Any:
+    # pydantic also takes a number as Unix seconds; the contract says ISO 8601 only.
+    if isinstance(value, str) and _ISO_DATE.match(value):
+        return value
+    if isinstance(value, datetime):
+        return value
+    raise ValueError(f"expected an ISO 8601 date-time (e.g. 2026-01-31T08:00:00Z), got {value!r}")
+
+
+#: A date-time parameter given in ISO 8601 only (never Unix seconds).
+IsoDateTime = Annotated[datetime, BeforeValidator(_iso_8601)]

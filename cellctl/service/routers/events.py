@@ -13,10 +13,11 @@ router = APIRouter(tags=["status"])
 
 @router.get("/events", response_class=StreamingResponse)
 async def events(_: Reader, controller: Controller, hub: Hub) -> StreamingResponse:
-    """An SSE stream: first a ``status`` event, then ``status``, ``step``, ``cycle`` and
-    ``result`` events (JSON data), a comment line as keep-alive."""
+    """An SSE stream: first a ``status`` and a ``links`` event, then ``status``, ``step``,
+    ``cycle``, ``result``, ``heartbeat`` (once a second), ``links`` (on change), ``alarm`` and
+    the calibration router's events (JSON data), a comment line as keep-alive."""
     return StreamingResponse(
-        hub.stream(controller.status),
+        hub.stream(controller.status, lambda: [("links", controller.links())]),
         media_type="text/event-stream",
         headers={"X-Accel-Buffering": "no"},
     )

@@ -1,0 +1,112 @@
+// Entry point: capabilities, session, live data, top bar and the hash router.
+
+import { api, clearToken, getToken, has, loadCapabilities } from "./api.js";
+import { fill, h, message } from "./dom.js";
+import { refreshAlarms, snapshot, startLive, startTicker } from "./live.js";
+import { can, emit, on, state } from "./store.js";
+import { initTopbar } from "./topbar.js";
+import * as cellPage from "./pages/cell.js";
+import * as historyPage from "./pages/history.js";
+import * as spcPage from "./pages/spc.js";
+import * as calibrationPage from "./pages/calibration.js";
+import * as simPage from "./pages/sim.js";
+import * as loginPage from "./pages/login.js";
+
+const ROUTES = {
+  live: cellPage,
+  history: historyPage,
+  result: historyPage,
+  spc: spcPage,
+  calibration: calibrationPage,
+  sim: simPage,
+  login: loginPage,
+};
+
+let cleanup = null;
+let firstRender = true;
+
+function parseHash() {
+  const parts = location.hash.replace(/^#\/?/, "").split("/").filter(Boolean).map(decodeURIComponent);
+  const name = parts[0] && ROUTES[parts[0]] ? parts[0] : "live";
+  return { name, args: parts.slice(1) };
+}
+
+function updateNav() {
+  const simulation = Boolean(state.session ? state.session.simulation : has("get", "/sim/truth"));
+  document.querySelector('.nav a[data-route="calibration"]').hidden = !can("engineer");
+  document.querySelector('.nav a[data-route="sim"]').hidden = !simulation;
+  const { name } = parseHash();
+  const current = name === "result" ? "history" : name;
+  for (const a of document.querySelectorAll(".nav a")) {
+    if (a.dataset.route === current) a.setAttribute("aria-current", "page");
+    else a.removeAttribute("aria-current");
+  }
+}
+
+function route() {
+  if (cleanup) cleanup();
+  cleanup = null;
+  const main = document.getElementById("main");
+  const { name, args } = parseHash();
+  updateNav();
+  try {
+    const result = ROUTES[name].render(main, { route: name, args });
+    cleanup = typeof result === "function" ? result : null;
+  } catch (err) {
+    console.error(err);
+    fill(main, message(`This page failed: ${err.message}`, "error"));
+  }
+  document.title = `cellctl HMI - ${name}`;
+  if (!firstRender) main.focus({ preventScroll: true });
+  firstRender = false;
+}
+
+async function loadSession() {
+  let session = null;
+  if (has("get", "/session")) {
+    try {
+      session = await api("/session");
+    } catch (err) {
+      if (err.status === 401) {
+        clearToken(); // the stored token is no longer valid
+        try {
+          session = await api("/session", { token: null });
+        } catch {
+          session = null;
+        }
+      }
+    }
+  } else if (getToken()) {
+    session = null;
+  }
+  state.session = session;
+  emit("session", session);
+}
+
+async function onLoginChange() {
+  await loadSession();
+  updateNav();
+  startLive();
+  await snapshot();
+  refreshAlarms();
+  route();
+}
+
+async function start() {
+  initTopbar();
+  await loadCapabilities();
+  await loadSession();
+  startTicker();
+  startLive();
+  await snapshot();
+  refreshAlarms();
+  window.addEventListener("hashchange", route);
+  on("login", onLoginChange);
+  on("logout", () => { onLoginChange(); location.hash = "#/live"; });
+  route();
+}
+
+start().catch((err) => {
+  console.error(err);
+  fill(document.getElementById("main"), h("p", { class: "message error" }, `The HMI failed to start: ${err.message}`));
+});

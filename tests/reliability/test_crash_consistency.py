@@ -1,0 +1,254 @@
+"""Crash consistency: kill -9 of ``cellctl sim`` (a subprocess, real drivers, SimHardware) at
+random points of a cycle and of its result write, restarted on the same database each time.
+
+Kill points (seeded):
+
+- ``trigger``: while ``POST /cycles`` is in flight (between the row's insert and the 202);
+- ``step``: a random delay after a random step event (interlocks .. P6.3): mid-measurement;
+- ``result_window``: uniformly within 1.2 times the measured time from the ``evaluate`` step
+  event to the ``result`` event (evaluation in the pool, the SCARA's return, the commit, the
+  result event), so that some kills land before the commit and some after it; no test hook
+  in the service: the window is found from the outside;
+- ``locked_write``: after the ``evaluate`` event the test takes the database's write lock
+  (SQLite ``BEGIN IMMEDIATE``; PostgreSQL ``LOCK TABLE cycles IN EXCLUSIVE MODE``) and holds it
+  past the window, so the service's ``finish_cycle`` is waiting on it when the kill comes.
+
+After each kill (service dead) and after each restart, the database must pass
+``PRAGMA integrity_check`` (SQLite) and the result invariants of
+:func:`cellctl.service.soak.check_database` (no ``running`` cycle after a start, a decision only
+with ``done``, every ``done`` cycle with features and provenance, no ``accept`` with a fault
+code); every earlier row must be unchanged; the interrupted cycle is ``aborted``, unless its
+result was committed before the kill, in which case it is kept exactly as committed; REST
+reports the same. The tally of where the result-window kills landed is printed (``-s``).
+
+Runs on SQLite always and on PostgreSQL when ``$CELLCTL_TEST_POSTGRES_URL`` is set (``cellctl
+sim --db`` takes a URL), in a schema of its own.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import sqlite3
+import statistics
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from cellctl.evaluation.program import BUNDLED_PROGRAM, load_program
+from cellctl.persistence.db import database_url
+from cellctl.service.soak import PLC, DatabaseCheck, SimService, check_database
+from tests.reliability.support import (
+    EventRecorder,
+    drop_postgres_schema,
+    is_result,
+    is_step,
+    postgres_url_in_schema,
+    ready_or_reset,
+    trigger,
+    wait_status,
+)
+
+SEED = 11
+STEPS = ("interlocks", *load_program(BUNDLED_PROGRAM).measurement_ids)
+CI_KILLS = {"trigger": 2, "step": 4, "result_window": 8, "locked_write": 2}
+SLOW_KILLS = {"trigger": 5, "step": 15, "result_window": 40, "locked_write": 6}
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield database_url(str(tmp_path / "crash.sqlite"))
+        return
+    pg = postgres_url_in_schema()
+    if pg is None:
+        pytest.skip("PostgreSQL: set $CELLCTL_TEST_POSTGRES_URL")
+    url, schema = pg
+    try:
+        yield url
+    finally:
+        drop_postgres_schema(schema)
+
+
+class Life:
+    """One life of the service: process, client, event recorder."""
+
+    def __init__(self, service: SimService, client: httpx.AsyncClient, rec: EventRecorder):
+        self.service, self.client, self.rec = service, client, rec
+        self.startup_faults: list[str] = []
+
+    @classmethod
+    async def start(cls, db: str, workdir: Path, n: int) -> Life:
+        service = await SimService.start(db, seed=SEED, time_scale=50, workdir=workdir,
+                                         name=f"life-{n:03d}")  # fmt: skip
+        client = httpx.AsyncClient(base_url=service.url + "/api/v1", timeout=15)
+        life = cls(service, client, EventRecorder(client))
+        life.startup_faults = await ready_or_reset(client)
+        await life.rec.__aenter__()
+        return life
+
+    async def close(self, kill: bool) -> None:
+        await self.rec.__aexit__(None, None, None)
+        await self.client.aclose()
+        if kill:
+            await self.service.kill9()
+        else:
+            await self.service.stop()
+
+
+@contextlib.contextmanager
+def write_lock(url: str) -> Iterator[None]:
+    """Hold the database's write lock (the service's writes wait on it)."""
+    if url.startswith("sqlite"):
+        conn = sqlite3.connect(url.removeprefix("sqlite:///"), timeout=10, isolation_level=None)
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            yield
+        finally:
+            conn.execute("ROLLBACK")
+            conn.close()
+        return
+    engine = sa.create_engine(url)
+    try:
+        with engine.connect() as conn:
+            trans = conn.begin()
+            conn.exec_driver_sql("LOCK TABLE cycles IN EXCLUSIVE MODE")
+            try:
+                yield
+            finally:
+                trans.rollback()
+    finally:
+        engine.dispose()
+
+
+def comparable(row: dict[str, Any]) -> dict[str, Any]:
+    """The REST cycle object part of a database row."""
+    return {k: v for k, v in row.items() if k not in ("raw_measurements", "columns")}
+
+
+def consistent(check: DatabaseCheck, before: DatabaseCheck, when: str) -> None:
+    assert check.integrity in ("ok", "n/a"), f"{when}: integrity_check says {check.integrity}"
+    assert not check.violations, f"{when}: {check.violations}"
+    changed = [cid for cid, row in before.rows.items() if check.rows.get(cid) != row]
+    assert not changed, f"{when}: earlier committed rows changed or vanished: {changed}"
+
+
+async def result_window(life: Life, n: int = 3) -> float:
+    """Median time from the ``evaluate`` step event to the ``result`` event (s), clean cycles."""
+    spans = []
+    for i in range(n):
+        life.rec.drain()
+        cid = await trigger(life.client, f"WINDOW-{i}")
+        start = await life.rec.until(is_step(cid, "evaluate"))
+        end = await life.rec.until(is_result(cid))
+        assert end.data["state"] == "done" and end.data["decision"] in ("accept", "reject")
+        spans.append(end.at - start.at)
+        await wait_status(life.client, lambda s: s["ready"])
+    return statistics.median(spans)
+
+
+async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[str, Any]:
+    rng = np.random.default_rng([SEED, 3])
+    plan = [k for k, n in kills.items() for _ in range(n)]
+    rng.shuffle(plan)
+    life = await Life.start(db, workdir, 0)
+    tally: Counter[str] = Counter()
+    startup_faults: list[str] = list(life.startup_faults)
+    try:
+        window = await result_window(life)
+        for i, kind in enumerate(plan, start=1):
+            before = check_database(db)
+            consistent(before, before, f"kill {i} ({kind}), before")
+            r = await life.client.post("/sim/part", json={"seed": int(rng.integers(0, 10**6))},
+                                       headers=PLC)  # fmt: skip
+            assert r.status_code == 200, r.text
+            life.rec.drain()
+            cid: str | None = None
+            if kind == "trigger":
+                post = asyncio.create_task(trigger(life.client, f"CRASH-{i}"))
+                await asyncio.sleep(float(rng.uniform(0.0, 0.01)))
+                await life.service.kill9()
+                with contextlib.suppress(httpx.HTTPError, AssertionError):
+                    cid = await post
+            else:
+                cid = await trigger(life.client, f"CRASH-{i}")
+                if kind == "step":
+                    await life.rec.until(is_step(cid, str(rng.choice(STEPS))))
+                    await asyncio.sleep(float(rng.uniform(0.0, 0.02)))
+                elif kind == "result_window":
+                    await life.rec.until(is_step(cid, "evaluate"))
+                    await asyncio.sleep(float(rng.uniform(0.0, 1.2 * window)))
+                if kind == "locked_write":
+                    await life.rec.until(is_step(cid, "evaluate"))
+                    with write_lock(db):
+                        await asyncio.sleep(window + 0.3)
+                        status = (await life.client.get("/status")).json()
+                        # the result cannot be committed, so nothing may show it
+                        assert status["cycle_id"] == cid and status["state"] == "running"
+                        assert not any(is_result(cid)(e) for e in life.rec.seen)
+                        await life.service.kill9()
+                else:
+                    await life.service.kill9()
+            seen_result = cid is not None and any(is_result(cid)(e) for e in life.rec.seen)
+            await life.close(kill=True)
+            dead = check_database(db, allow_running=True)
+            consistent(dead, before, f"kill {i} ({kind}), service dead")
+            new = {c: row for c, row in dead.rows.items() if c not in before.rows}
+            assert len(new) <= 1, new
+            if cid is not None:
+                assert set(new) == {cid}, "the acknowledged cycle must be stored"
+            elif new:
+                cid = next(iter(new))  # stored, the 202 never came back
+            life = await Life.start(db, workdir, i)
+            startup_faults += life.startup_faults
+            after = check_database(db)  # no cycle may be left running
+            consistent(after, before, f"kill {i} ({kind}), after restart")
+            if cid is None:
+                tally["trigger: nothing stored"] += 1
+                continue
+            at_kill, now = dead.rows[cid], after.rows[cid]
+            if at_kill["state"] == "running":
+                assert now["state"] == "aborted" and now["decision"] is None, now
+                assert not seen_result
+                tally[f"{kind}: aborted"] += 1
+            else:  # committed before the kill: kept exactly as committed
+                assert kind == "result_window", (kind, at_kill["state"])
+                assert now == at_kill
+                tally[
+                    f"{kind}: committed, {'after' if seen_result else 'before'} result event"
+                ] += 1
+            assert comparable(now) == (await life.client.get(f"/cycles/{cid}")).json()
+    finally:
+        await life.close(kill=False)
+    final = check_database(db)
+    assert not final.violations
+    return {
+        "window_s": round(window, 4), "tally": dict(sorted(tally.items())), "kills": len(plan),
+        "startup_faults_reset": startup_faults,
+    }  # fmt: skip
+
+
+@pytest.mark.timeout(600)
+async def test_kill_9_during_cycles_and_result_writes(db_url: str, tmp_path: Path) -> None:
+    report = await crash_series(db_url, tmp_path, CI_KILLS)
+    print(f"\ncrash consistency ({db_url.split(':', 1)[0]}): {report}")
+    tally = report["tally"]
+    assert sum(tally.values()) == report["kills"] == sum(CI_KILLS.values())
+    assert tally.get("step: aborted") == CI_KILLS["step"]
+    assert tally.get("locked_write: aborted") == CI_KILLS["locked_write"]
+    # the result-window kills really were in the window: some before the commit
+    assert tally.get("result_window: aborted", 0) >= 1, tally
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+async def test_kill_9_many_times(db_url: str, tmp_path: Path) -> None:
+    report = await crash_series(db_url, tmp_path, SLOW_KILLS)
+    print(f"\ncrash consistency, long ({db_url.split(':', 1)[0]}): {report}")
+    assert sum(report["tally"].values()) == sum(SLOW_KILLS.values())
