@@ -32,6 +32,7 @@ from cellctl import __version__
 from cellctl.argtypes import int_at_least, nonnegative_float, positive_float
 from cellctl.errors import CellctlError
 from cellctl.persistence.cli import add_results_parser
+from cellctl.service.bench_load import add_bench_load_parser
 from cellctl.service.bench_status import add_bench_status_parser
 from cellctl.service.cli import add_serve_parser, add_sim_parser
 from cellctl.service.soak import add_soak_parser
@@ -720,6 +721,7 @@ BENCH_COMMANDS: list[Builder] = [
     _build_bench_evaluate,
     add_bench_stripe_parser,
     add_bench_status_parser,
+    add_bench_load_parser,
 ]
 COMMANDS: list[Builder] = [
     _build_evaluate,

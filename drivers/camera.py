@@ -224,19 +224,22 @@ class GenICamCamera(ExecutorCamera):
         self._acquirer: Any = None
 
     def _open_blocking(self) -> None:
-        # The producer first: a wrong path is the likelier mistake on a cell, and says more.
+        # Every problem of the set-up at once (a missing producer file and a missing package
+        # are both likely on a new cell), the producer first.
+        problems = []
         if not Path(self.cti_file).is_file():
-            raise NotConnectedError(
-                f"{self.name}: GenTL producer {self.cti_file!r} not found (camera.cti_file: "
-                "the .cti file of the camera vendor's SDK)"
+            problems.append(
+                f"GenTL producer {self.cti_file!r} not found (camera.cti_file: the .cti file "
+                "of the camera vendor's SDK)"
             )
         try:
             from harvesters.core import Harvester  # optional dependency
-        except ImportError as exc:
-            raise NotConnectedError(
-                f"{self.name}: the 'harvesters' package is not installed "
-                "(pip install 'cellctl[genicam]')"
-            ) from exc
+        except ImportError:
+            problems.append(
+                "the 'harvesters' package is not installed (pip install 'cellctl[genicam]')"
+            )
+        if problems:
+            raise NotConnectedError(f"{self.name}: " + "; ".join(problems))
         h = Harvester()
         try:
             h.add_file(self.cti_file)

@@ -15,8 +15,12 @@ Layout (version 1; lengths in mm, see ``docs/gantry-model.md``)::
 
 The checksum is the sha256 of the canonical JSON (``sort_keys``, separators ``(",", ":")``,
 ASCII) of the whole document except ``"checksum"``. Top-level sections this version does not
-know (a later ``"sensor"`` section for camera / laser plane / hand-eye calibration) are kept on
-load, written back on save and covered by the checksum.
+interpret are kept on load, written back on save and covered by the checksum. The ``"sensor"``
+section (camera / laser plane / hand-eye calibration, ``cellctl.vision.sensor_calibration``) is
+one of them; when it carries its format mark its structure is checked at load, so that a bad one
+is refused naming the entry (``sensor.camera.camera_matrix ...``).
+
+Files are written atomically (:func:`write_atomically`): a failed save leaves the previous file.
 """
 
 from __future__ import annotations
@@ -515,9 +519,9 @@ def _check_sensor_section(rd: _Reader, raw: Any) -> None:
 
     mount = rd.obj(rd.key(sec, "mount", "sensor"), "sensor.mount")
     for name in ("rotvec_deg", "translation_mm", "rotation_std_deg", "translation_std_mm"):
-        v = _vector(rd, rd.key(mount, name, "sensor.mount"), f"sensor.mount.{name}")
-        if v.size != 3:
-            raise rd.fail(f"sensor.mount.{name} must hold 3 numbers, got {v.size}")
+        vec = _vector(rd, rd.key(mount, name, "sensor.mount"), f"sensor.mount.{name}")
+        if vec.size != 3:
+            raise rd.fail(f"sensor.mount.{name} must hold 3 numbers, got {vec.size}")
     rd.number(rd.key(mount, "rms_mm", "sensor.mount"), "sensor.mount.rms_mm")
     for name in ("n_points", "n_positions"):
         _integer(rd, rd.key(mount, name, "sensor.mount"), f"sensor.mount.{name}", 0)

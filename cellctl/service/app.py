@@ -19,6 +19,7 @@ from typing import Any
 
 import structlog
 from fastapi import FastAPI, Request, Response
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -38,6 +39,7 @@ from cellctl.service.routers import alarms as alarm_routes
 from cellctl.service.routers import calibration as calibration_routes
 from cellctl.service.routers import cell, cycles, events, health, results, session, spc, status
 from cellctl.service.routers import config as config_routes
+from cellctl.service.routers.deps import validation_error_answer
 from cellctl.service.runtime_config import RuntimeConfig
 from cellctl.service.settings import CellSettings, SettingsError
 from cellctl.vision.sensor_calibration import SensorCalibration, sensor_calibration_of
@@ -388,4 +390,5 @@ def create_app(
     app.mount("/static", StaticFiles(directory=str(static_dir)), name="static")
 
     install_openapi_errors(app)  # 401/403/413/422 answers in the OpenAPI document
+    app.add_exception_handler(RequestValidationError, validation_error_answer)  # NaN: no 500
     return app

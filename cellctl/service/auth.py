@@ -182,9 +182,9 @@ def document_access(schema: dict[str, Any], routes: Iterable[Any], *, open_reads
     """Add the error answers the service really gives to the OpenAPI ``schema`` (in place,
     idempotent): 401 (with ``WWW-Authenticate``) and 403 where the route's role check can
     refuse, ``security`` dropped on reads while ``open_reads`` (the token is then ignored),
-    400 (unparsable) and 413 (too large) on operations with a request body, and 422 as either FastAPI's validation error or a
-    ``{"detail": str}`` (routes refuse bad values with a sentence naming them). Error answers
-    without content get the ``{"detail": str}`` schema."""
+    400 (unparsable) and 413 (too large) on operations with a request body, and 422 as either
+    FastAPI's validation error or a ``{"detail": str}`` (routes refuse bad values with a
+    sentence naming them). Error answers without content get the ``{"detail": str}`` schema."""
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     components.setdefault("ErrorOut", ErrorOut.model_json_schema())
     paths = schema.get("paths", {})

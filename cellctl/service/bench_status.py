@@ -298,12 +298,24 @@ def _run_wrk(wrk: str, url: str, connections: int, duration_s: float) -> dict[st
 class _SimProcess:
     """``cellctl sim`` on a free port in its own process group; :meth:`stop` ends the group."""
 
-    def __init__(self, db: Path, log: Path, seed: int, time_scale: float) -> None:
+    def __init__(
+        self,
+        db: Path,
+        log: Path,
+        seed: int,
+        time_scale: float,
+        switch_interval_s: float | None = None,
+    ) -> None:
         self._log = log.open("wb")
+        # switch_interval_s: sys.setswitchinterval in the service process (an experiment knob:
+        # how long a thread may hold the GIL before the event loop gets it back).
+        switch = (
+            "" if switch_interval_s is None else f"sys.setswitchinterval({switch_interval_s!r}); "
+        )
         cmd = [
             sys.executable,
             "-c",
-            "import sys; from cellctl.cli import main; sys.exit(main(sys.argv[1:]))",
+            f"import sys; {switch}from cellctl.cli import main; sys.exit(main(sys.argv[1:]))",
             "sim",
             "--port",
             "0",
@@ -439,9 +451,13 @@ class _Trigger(threading.Thread):
 
 
 @contextlib.contextmanager
-def _running_cell(seed: int, time_scale: float) -> Iterator[tuple[_SimProcess, _Trigger]]:
+def _running_cell(
+    seed: int, time_scale: float, switch_interval_s: float | None = None
+) -> Iterator[tuple[_SimProcess, _Trigger]]:
     with tempfile.TemporaryDirectory(prefix="cellctl-bench-status-") as tmp:
-        sim = _SimProcess(Path(tmp) / "bench.sqlite", Path(tmp) / "sim.log", seed, time_scale)
+        sim = _SimProcess(
+            Path(tmp) / "bench.sqlite", Path(tmp) / "sim.log", seed, time_scale, switch_interval_s
+        )
         trigger: _Trigger | None = None
         try:
             _wait_ready(sim.port)

@@ -584,6 +584,7 @@ class SoakRunner:
                     killer = asyncio.create_task(self._kill_later(trigger_kill, plan.index))
                 self.log.write("trigger", gen=self.gen, index=plan.index, attempt=attempt,
                                key=key, part_id=part_id, expect=plan.expect)  # fmt: skip
+                gen = self.gen  # an answer to this request comes from this life
                 r = await self._request(
                     "POST", "/cycles", what="trigger", json={"part_id": part_id},
                     headers={**PLC, "Idempotency-Key": key},
@@ -596,17 +597,17 @@ class SoakRunner:
                 continue
             if r.status_code == 202:
                 cycle_id = str(r.json()["cycle_id"])
-                self.log.write("accepted", gen=self.gen, index=plan.index, cycle_id=cycle_id,
-                               key=key, created=True)  # fmt: skip
+                self.log.write("accepted", gen=gen, index=plan.index, cycle_id=cycle_id,
+                               key=key)  # fmt: skip
             elif r.status_code == 409:
                 await asyncio.sleep(0.05)
             else:
                 self.log.write("unexpected", gen=self.gen, what="trigger", status=r.status_code)
                 return
-        gen = self.gen
+        # after a kill at the trigger the cycle's life is over: no events will come for it
         watcher = asyncio.create_task(self._watch(plan, cycle_id, gen))
         try:
-            await self._follow(cycle_id)
+            await self._follow(cycle_id, restarted=self.gen != gen)
             # the watcher ends on the result event, or with a kill it is still carrying out
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(asyncio.shield(watcher), 5.0)
@@ -634,12 +635,11 @@ class SoakRunner:
         await asyncio.sleep(kill.delay_s)
         await self.kill(kill.moment, None, index=index, delay_s=kill.delay_s)
 
-    async def _follow(self, cycle_id: str) -> dict[str, Any]:
+    async def _follow(self, cycle_id: str, *, restarted: bool = False) -> dict[str, Any]:
         """The PLC: poll /status until this cycle is the last one, then read it. After a
         restart the cycle is read directly (aborted, or its committed end)."""
         end = time.monotonic() + CYCLE_TIMEOUT_S
         polls = 0
-        restarted = False
         while True:
             try:
                 if restarted:
@@ -843,6 +843,7 @@ class SoakFigures:
     running: int = 0
     faults_by_code: dict[str, int] = field(default_factory=dict)
     faults_injected: dict[str, int] = field(default_factory=dict)
+    faults_not_injected: int = 0
     faults_exposed: int = 0
     uncertain_fault_timing: int = 0
     uncertain_accepts: int = 0
@@ -1194,6 +1195,12 @@ def analyse(
             end = row.get("decision") or row.get("state") or "not stored"
             outcomes[f"{r['fault']}: {end}"] += 1
     fig.faults_injected = dict(sorted(outcomes.items()))
+    with_fault = {r["cycle_id"] for r in records if r["kind"] == "fault_inject"}
+    details["faults_not_injected"] = [
+        f"{cid}: {row['fault_code']} {row['fault_text']}"
+        for cid, row in new.items() if row["state"] == "fault" and cid not in with_fault
+    ]  # fmt: skip
+    fig.faults_not_injected = len(details["faults_not_injected"])
     details["false_accepts"], details["false_rejects"] = _check_accepts(
         fig, rep, db, new, exposed, tolerances
     )
@@ -1250,6 +1257,7 @@ def format_table(fig: SoakFigures, header: str = "") -> str:
     ]
     rows += [(f"  {name}", n) for name, n in fig.faults_injected.items()]
     rows += [
+        ("cycles in fault with nothing injected", fig.faults_not_injected),
         ("cycles proven exposed (a step began after it)", fig.faults_exposed),
         ("  of which ended in fault", fig.exposed_ended_in_fault),
         ("  of which rejected", fig.exposed_rejected),

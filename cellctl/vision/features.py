@@ -92,9 +92,7 @@ class StripeScan:
         if pos.ndim != 1:
             raise FrameError(f"stripe scan: position_px must be 1-D, got shape {pos.shape}")
         if valid.shape != pos.shape:
-            raise FrameError(
-                f"stripe scan: valid has shape {valid.shape}, position_px {pos.shape}"
-            )
+            raise FrameError(f"stripe scan: valid has shape {valid.shape}, position_px {pos.shape}")
         if self.index is not None and np.shape(self.index) != pos.shape:
             raise FrameError(
                 f"stripe scan: index has shape {np.shape(self.index)}, position_px {pos.shape}"

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -127,7 +128,7 @@ def _check_frame(
                 f"{arr.shape[1]}x{arr.shape[0]} frame"
             )
         arr = arr[y : y + h, x : x + w]
-    return arr
+    return cast("NDArray[np.unsignedinteger]", arr)  # dtype checked above: uint8 or uint16
 
 
 @lru_cache(maxsize=64)

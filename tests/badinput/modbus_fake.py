@@ -50,6 +50,10 @@ class FakeController:
     host_heartbeat: int = 0
     ack: bool = True
     ack_toggle_flip: bool = False
+    after_ack: deque[Scripted] = field(default_factory=deque)
+    """Scripted answers for the status reads after the first one that follows a command write
+    (that one acknowledges normally)."""
+    _acked: bool = False
     server: asyncio.Server | None = None
     writers: list[asyncio.StreamWriter] = field(default_factory=list)
 
@@ -82,6 +86,10 @@ class FakeController:
         if fc == 3:
             address, count = struct.unpack(">HH", pdu[1:5])
             self._tick()
+            if address == 0 and count == STATUS_COUNT and self.commands and not self._acked:
+                self._acked = True  # this read sees the acknowledge
+            elif address == 0 and count == STATUS_COUNT and self.commands and self.after_ack:
+                self.script.appendleft(self.after_ack.popleft())
             if address == 0 and count == STATUS_COUNT and self.script:
                 s = self.script.popleft()
                 if s.raw is not None:
@@ -102,6 +110,7 @@ class FakeController:
             values = list(struct.unpack(f">{count}H", pdu[6 : 6 + 2 * count]))
             if address == COMMAND_ADDRESS and count == COMMAND_COUNT:
                 self.commands.append(values)
+                self._acked = False
                 if self.ack:
                     self._acknowledge(values)
             return mbap(tid, unit, pdu[:5])

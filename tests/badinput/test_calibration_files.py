@@ -209,7 +209,8 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     (
         "covariance-diagonal",
         cov(_diag_mismatch),
-        f"gantry.standard_uncertainty.{PARAMETER_NAMES[2]} = 0.003 does not match the covariance diagonal",
+        f"gantry.standard_uncertainty.{PARAMETER_NAMES[2]} = 0.003 does not match the "
+        "covariance diagonal",
     ),
     (
         "fixed-unknown",
@@ -383,7 +384,7 @@ def test_edited_value_fails_the_checksum_and_not_utf8(tmp_path: Path) -> None:
     with pytest.raises(CalibrationFileError, match="not a text"):
         load_calibration(path)
     with pytest.raises(
-        CalibrationFileError, match="calibration is for a gantry with l0 = 2190.0 mm"
+        CalibrationFileError, match=r"calibration is for a gantry with l0 = 2190\.0 mm"
     ):
         parse_calibration(json.dumps(BASE), "p.json", expected_l0_mm=2000.0)
 

@@ -92,10 +92,10 @@ def test_calibrate_with_bad_inputs_leaves_the_existing_calibration(
     # A corrupt prior.
     prior = damaged_copy(existing_out, tmp_path / "prior.json", '"k_x1": ', '"k_x1": 1e-3 + ')
     cases.append(
-        (calibrate_args(reference, raws) + ["--prior", str(prior)], (f"{prior}", "not valid JSON"))
+        ([*calibrate_args(reference, raws), "--prior", str(prior)], (f"{prior}", "not valid JSON"))
     )
     # A parameter name that does not exist.
-    cases.append((calibrate_args(reference, raws) + ["--fix", "k_q"], ("k_q",)))
+    cases.append(([*calibrate_args(reference, raws), "--fix", "k_q"], ("k_q",)))
     # Pairs that do not match.
     cases.append(
         (

@@ -5,19 +5,24 @@ Cases edit one line of the paper's Table 4 file; the expected line is the edited
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cellctl.errors import MeasurementFileError
+from cellctl.evaluation.evaluate import evaluate_part
 from cellctl.evaluation.measurements import (
     MEASUREMENT_IDS,
     parse_point_csv_text,
     read_measurements,
     read_point_csv,
 )
+from cellctl.evaluation.program import load_program
 from tests.badinput.conftest import FileState, assert_bad_input, bundled_text, run_cli
 
 GOOD = bundled_text("paper", "table4_raw.csv")
@@ -192,3 +197,28 @@ def test_random_rows_give_points_or_a_measurement_file_error(
         assert all(math.isfinite(v) for v in xyz), (fid, xyz)
         row = next(r for r in rows if r[0].strip() == fid)
         assert [float(c) for c in row[1:]] == list(xyz)
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (
+            lambda m: {**m, "P1": np.array([np.nan, 1.0, 2.0])},
+            "reading P1 must be three finite numbers",
+        ),
+        (
+            lambda m: {**m, "P5.1": np.array([np.inf, 1.0, 2.0])},
+            "reading P5.1 must be three finite",
+        ),
+        (lambda m: {**m, "P3": np.array([1.0, 2.0])}, "reading P3 must be three finite numbers"),
+        (lambda m: {k: v for k, v in m.items() if k != "P2"}, "readings missing for P2"),
+        (lambda m: {**m, "P9": np.zeros(3)}, "readings not in program 'front-chassis': P9"),
+    ],
+    ids=["nan", "inf", "two-values", "missing", "extra"],
+)
+def test_evaluate_part_refuses_bad_readings_from_the_cycle(change: Any, needle: str) -> None:
+    """The cycle hands readings to evaluate_part directly (no file): the same checks apply."""
+    program = load_program()
+    readings = parse_point_csv_text(GOOD, "paper", required=program.measurement_ids, exact=True)
+    with pytest.raises(MeasurementFileError, match=re.escape(needle)):
+        evaluate_part(change(readings), program, None, samples=20)

@@ -397,17 +397,10 @@ async def test_garbled_status_during_a_move_is_a_protocol_error(gantry: Rig) -> 
     before = await g.status(timeout_s=1.0)
     # After the command write the fake acknowledges (BUSY); the next block is garbled: X1's
     # low word changed (so its positions differ) and SKEW no longer X2 - X1.
-    garbled = words(GANTRY_OK, r11=0x1234, r21=12345)
-
-    async def garble_after_ack() -> None:
-        while not gantry.fake.commands:
-            await asyncio.sleep(0.001)
-        gantry.fake.script.append(Scripted(words=garbled))
-
-    task = asyncio.create_task(garble_after_ack())
+    gantry.fake.after_ack.append(Scripted(words=words(GANTRY_OK, r11=0x1234, r21=12345)))
     with pytest.raises(ProtocolError, match=r"gantry status: SKEW 12345 counts but X2 - X1 = "):
         await g.move_to(1200.0, 600.0, -150.0, 0.0, timeout_s=1.0)
-    await task
+    assert not gantry.fake.after_ack, "the garbled block was read"
     after = g.last_status()
     # The cache holds the last valid block (the acknowledge, BUSY), not the garbled positions.
     assert after is not None and after.busy

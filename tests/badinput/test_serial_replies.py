@@ -10,7 +10,7 @@ they were, and no action is sent twice."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Any
 
 import pytest
@@ -335,9 +335,9 @@ CASES: list[tuple[str, str, Damage, Op, type[DriverError], tuple[str, ...]]] = [
 
 
 @pytest.fixture
-def head() -> AsyncIterator[FakeHead]:
+def head() -> Iterator[FakeHead]:
     h = FakeHead().start()
-    yield h  # type: ignore[misc]
+    yield h
     h.stop()
 
 

@@ -43,10 +43,49 @@ def browser(chromium_path: str) -> Iterator[Any]:
             b.close()
 
 
-@pytest.fixture(scope="module")
-def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
-    p = SimProcess(tmp_path_factory.mktemp("hmi") / "cell.sqlite", seed=5, time_scale=50)
+def _time_scale(module: Any) -> float:
+    return float(getattr(module, "SIM_TIME_SCALE", 50))
+
+
+@pytest.fixture(scope="session")
+def sim_launches(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[dict[str, SimProcess]]:
+    """One ``cellctl sim`` per selected test module, all launched at once (their start-up
+    calibrations overlap instead of adding up), each with its own SQLite file."""
+    modules = {item.module.__name__: item.module for item in request.session.items
+               if item.module is not None and item.module.__name__.startswith("tests.hmi.")}  # fmt: skip
+    launched = {
+        name: SimProcess(
+            tmp_path_factory.mktemp("hmi") / "cell.sqlite",
+            seed=5,
+            time_scale=_time_scale(module),
+            wait=False,
+        )
+        for name, module in modules.items()
+    }
     try:
+        yield launched
+    finally:
+        for p in launched.values():
+            p.stop()
+
+
+@pytest.fixture(scope="module")
+def sim(
+    request: pytest.FixtureRequest,
+    sim_launches: dict[str, SimProcess],
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[SimProcess]:
+    """The ``cellctl sim`` of this test module (its SIM_TIME_SCALE, default 50, sets the
+    speed), stopped when the module ends."""
+    p = sim_launches.get(request.module.__name__) or SimProcess(
+        tmp_path_factory.mktemp("hmi") / "cell.sqlite",
+        seed=5,
+        time_scale=_time_scale(request.module),
+    )
+    try:
+        p.wait_started()
         yield p
     finally:
         p.stop()
@@ -57,6 +96,17 @@ def rest(sim: SimProcess) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=sim.url + "/api/v1", timeout=15) as c:
         wait_status(c, lambda s: s["ready"], 30)
         yield c
+
+
+@pytest.fixture(autouse=True)
+def ready_cell(rest: httpx.Client) -> None:
+    """Each test starts on a ready cell: a fault left by an earlier test (or by the simulated
+    watchdogs on an overloaded machine) is cleared and reset here, so it cannot cascade."""
+    status = wait_status(rest, lambda s: s["ready"] or s["state"] in ("fault", "estop"), 30)
+    if not status["ready"]:
+        rest.delete("/sim/faults", headers=PLC)
+        assert rest.post("/reset", headers=PLC).status_code == 202
+        wait_status(rest, lambda s: s["ready"], 30)
 
 
 def wait_status(

@@ -36,7 +36,7 @@ def find_chromium() -> str | None:
 class SimProcess:
     """``python -m cellctl sim`` on a free loopback port with its own SQLite file."""
 
-    def __init__(self, db: Path, *, seed: int = 5, time_scale: float = 50.0):
+    def __init__(self, db: Path, *, seed: int = 5, time_scale: float = 50.0, wait: bool = True):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cellctl", "sim", "--port", "0", "--db", str(db),
              "--seed", str(seed), "--time-scale", str(time_scale)],
@@ -44,16 +44,30 @@ class SimProcess:
         )  # fmt: skip
         self.stderr: list[str] = []
         threading.Thread(target=self._drain, daemon=True).start()
-        line: list[str] = []
+        self._line: list[str] = []
         assert self.proc.stdout is not None
         stdout = self.proc.stdout
-        reader = threading.Thread(target=lambda: line.append(stdout.readline()), daemon=True)
-        reader.start()
-        reader.join(START_TIMEOUT_S)
-        if not line or not line[0]:
-            self.stop()
-            raise AssertionError("cellctl sim did not start:\n" + "".join(self.stderr[-30:]))
-        self.url: str = json.loads(line[0])["url"]
+        self._reader = threading.Thread(
+            target=lambda: self._line.append(stdout.readline()), daemon=True
+        )
+        self._reader.start()
+        self._url: str | None = None
+        if wait:
+            self.wait_started()
+
+    def wait_started(self) -> str:
+        """Block until the service printed its URL (AssertionError with its stderr if not)."""
+        if self._url is None:
+            self._reader.join(START_TIMEOUT_S)
+            if not self._line or not self._line[0]:
+                self.stop()
+                raise AssertionError("cellctl sim did not start:\n" + "".join(self.stderr[-30:]))
+            self._url = str(json.loads(self._line[0])["url"])
+        return self._url
+
+    @property
+    def url(self) -> str:
+        return self.wait_started()
 
     def _drain(self) -> None:
         assert self.proc.stderr is not None

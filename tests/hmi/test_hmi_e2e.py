@@ -15,36 +15,12 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
-from cellctl.sequencer.faults import FaultCode
 from tests.hmi.conftest import PLC, Hmi, run_cycle, wait_status
 
 pytestmark = pytest.mark.timeout(120)
 
 VERDICT = '[data-testid="verdict"]'
 MARGIN_MM = 0.1  # a characteristic this far beyond / inside T is out / in whatever the U
-
-OBSERVE_RUNNING = """() => {
-  window.__seen = {running: false, cancelShown: false, cancelNote: false};
-  const check = () => {
-    if (document.querySelector('#cell-state')?.dataset.state === 'running') {
-      window.__seen.running = true;
-      if (!document.querySelector('#cancel-button').hidden) window.__seen.cancelShown = true;
-      const note = document.querySelector('#cancel-note, #cancel-button + p');
-      if (note && !note.hidden) window.__seen.cancelNote = true;
-    }
-  };
-  new MutationObserver(check).observe(document.querySelector('#cell-state'),
-    {attributes: true, childList: true, characterData: true, subtree: true});
-}"""
-
-
-CLICK_CANCEL_WHEN_SHOWN = """() => {
-  const button = document.querySelector('#cancel-button');
-  const observer = new MutationObserver(() => {
-    if (!button.hidden && !button.disabled) { observer.disconnect(); button.click(); }
-  });
-  observer.observe(button, {attributes: true});
-}"""
 
 
 def expect_result(page: Any, part_id: str, timeout_ms: float = 20000) -> None:
@@ -306,15 +282,17 @@ def test_calibration_page_for_engineer(hmi: Callable[..., Hmi], rest: httpx.Clie
 
 
 def test_role_gating(hmi: Callable[..., Hmi], rest: httpx.Client) -> None:
+    """What each role is offered (Cancel while running: test_hmi_running.py)."""
+    anonymous = hmi()
+    page = anonymous.open("sim")
+    expect(page.locator("#sim-denied")).to_contain_text("log in as plc")
+    expect(page.locator("#sim-fault-form")).to_be_hidden()
+
     plc = hmi(role="plc")
     page = plc.open()
     expect(page.locator("#tb-role")).to_contain_text("(plc)")
     expect(page.locator('.nav a[data-route="calibration"]')).to_be_hidden()
-    page.evaluate(OBSERVE_RUNNING)
-    run_cycle(rest, "ROLE-PLC")
-    expect_result(page, "ROLE-PLC")
-    seen = page.evaluate("window.__seen")
-    assert seen["running"] and not seen["cancelShown"] and seen["cancelNote"], seen
+    expect(page.locator("#trigger-panel")).to_be_visible()
     plc.go("calibration")
     expect(page.locator("#cal-denied")).to_contain_text("needs role engineer")
     expect(page.locator("#cal-run-button")).to_have_count(0)
@@ -322,28 +300,7 @@ def test_role_gating(hmi: Callable[..., Hmi], rest: httpx.Client) -> None:
     op = hmi(role="operator")
     page = op.open()
     expect(page.locator("#tb-role")).to_contain_text("(operator)")
-    page.evaluate(OBSERVE_RUNNING)
-    run_cycle(rest, "ROLE-OP")
-    expect_result(page, "ROLE-OP")
-    seen = page.evaluate("window.__seen")
-    assert seen["running"] and seen["cancelShown"], seen
     expect(page.locator('.nav a[data-route="calibration"]')).to_be_hidden()
-
-    # the operator's Cancel cancels: pressed the moment it appears (a cycle takes ~0.4 s here)
-    page.evaluate(CLICK_CANCEL_WHEN_SHOWN)
-    wait_status(rest, lambda s: s["ready"])
-    cancelled = rest.post("/cycles", json={"part_id": "ROLE-CANCEL"}, headers=PLC).json()[
-        "cycle_id"
-    ]
-    wait_status(rest, lambda s: s["last_cycle_id"] == cancelled and s["cycle_id"] is None)
-    record = rest.get(f"/cycles/{cancelled}").json()
-    assert record["fault_code"] == FaultCode.CANCELLED, record
-    expect_result(page, "ROLE-CANCEL")
-    expect(page.locator(VERDICT)).to_contain_text(record["fault_text"])
-    expect(page.locator("#fault-box")).to_be_visible()
-    page.click("#reset-button")
-    expect(page.locator("#cell-state")).to_have_text("ready", timeout=15000)
-
     # logging out takes the actions away again
     page.click("#tb-logout")
     expect(page.locator("#tb-role")).to_have_text("not logged in")

@@ -21,6 +21,7 @@ from cellctl.persistence.golden_store import GoldenMeasurement, GoldenStore
 from cellctl.persistence.tables import golden_runs
 
 IDS = ("P1", "P2", "P3", "P4", "P5", "P6")
+PARAMETER = {"name": "h_x", "active": 1.0, "active_u": 0.1, "proposed": 1.1, "proposed_u": None}
 
 
 @pytest.fixture
@@ -41,8 +42,7 @@ def measurement(rng: np.random.Generator, *, proposal: bool = True) -> GoldenMea
         else None,
         proposed_document=doc if proposal else None,
         calibration_error=None if proposal else "singular fit",
-        parameters=[{"name": "h_x", "active": 1.0, "active_u": 0.1, "proposed": 1.1,
-                     "proposed_u": None}],  # fmt: skip
+        parameters=[PARAMETER],
         rms_before_mm=float(rng.uniform(0.1, 0.4)),
         rms_after_mm=float(rng.uniform(0.001, 0.02)),
         deviations_mm=deviations,
@@ -108,7 +108,7 @@ def test_transitions_are_refused_where_they_make_no_sense(golden: GoldenStore) -
     with pytest.raises(CycleStateError, match="not queued"):
         golden.start_run("g1")
     with pytest.raises(CycleStateError):
-        new_run(golden, "g2", state="done")  # type: ignore[arg-type]
+        new_run(golden, "g2", state="done")
     bad = measurement(np.random.default_rng(2))
     bad = GoldenMeasurement(**{**bad.__dict__, "rms_after_mm": math.nan})
     new_run(golden, "g3", state="running")

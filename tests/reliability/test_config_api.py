@@ -131,40 +131,32 @@ async def test_patch_changes_audits_and_takes_effect_on_the_next_cycle(svc: Serv
     assert len([e for e in await audit(c) if e["action"] == "config.change"]) == 3
 
 
-@pytest.mark.parametrize(
-    ("body", "field"),
-    [
-        ({"tokens": []}, "tokens"),
-        ({"host": "0.0.0.0"}, "host"),
-        ({"open_reads": True}, "open_reads"),
-        ({"uncertain_policy": "maybe"}, "uncertain_policy"),
-        ({"golden_drift_limit_mm": -0.1}, "golden_drift_limit_mm"),
-        ({"golden_drift_limit_mm": 0}, "golden_drift_limit_mm"),
-        ({"golden_drift_limit_mm": 10.5}, "golden_drift_limit_mm"),
-        ({"golden_drift_limit_mm": None}, "golden_drift_limit_mm"),
-        ({"golden_drift_limit_mm": "a lot"}, "golden_drift_limit_mm"),
-        ({"uncertain_policy": "accept", "max_body_bytes": 10**9}, "max_body_bytes"),
-    ],
-)
-async def test_bad_values_are_refused_naming_the_field(
-    svc: Service, body: dict[str, Any], field: str
-) -> None:
+BAD = [
+    (b'{"tokens": []}', "tokens"),
+    (b'{"host": "0.0.0.0"}', "host"),
+    (b'{"open_reads": true}', "open_reads"),
+    (b'{"uncertain_policy": "maybe"}', "uncertain_policy"),
+    (b'{"golden_drift_limit_mm": -0.1}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": 0}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": 10.5}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": null}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": "a lot"}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": NaN}', "golden_drift_limit_mm"),
+    (b'{"golden_drift_limit_mm": Infinity}', "golden_drift_limit_mm"),
+    (b'{"uncertain_policy": "accept", "max_body_bytes": 1000000000}', "max_body_bytes"),
+]
+
+
+async def test_bad_values_are_refused_naming_the_field(svc: Service) -> None:
     c = svc.client
     before = (await c.get(f"{API}/config", headers=ENGINEER)).json()
-    r = await c.patch(f"{API}/config", json=body, headers=ENGINEER)
-    assert r.status_code == 422, r.text
-    assert field in r.text
+    json_body = {**ENGINEER, "Content-Type": "application/json"}
+    for body, field in BAD:
+        r = await c.patch(f"{API}/config", content=body, headers=json_body)
+        assert r.status_code == 422, (body, r.text)
+        assert field in r.text, (body, r.text)
     assert (await c.get(f"{API}/config", headers=ENGINEER)).json() == before
     assert not [e for e in await audit(c) if e["action"] == "config.change"]
-
-
-async def test_nan_is_refused(svc: Service) -> None:
-    r = await svc.client.patch(
-        f"{API}/config",
-        content=b'{"golden_drift_limit_mm": NaN}',
-        headers={**ENGINEER, "Content-Type": "application/json"},
-    )
-    assert r.status_code == 422 and "golden_drift_limit_mm" in r.text
 
 
 async def test_no_change_while_a_cycle_runs(svc: Service) -> None:

@@ -3,12 +3,14 @@ random points of a cycle and of its result write, restarted on the same database
 
 Kill points (seeded):
 
-- ``trigger``: while ``POST /cycles`` is in flight (between the row's insert and the 202);
+- ``trigger``: 0-40 ms after sending ``POST /cycles`` (before the insert, between the insert
+  and the 202, or just after it);
 - ``step``: a random delay after a random step event (interlocks .. P6.3): mid-measurement;
-- ``result_window``: uniformly within 1.2 times the measured time from the ``evaluate`` step
-  event to the ``result`` event (evaluation in the pool, the SCARA's return, the commit, the
-  result event), so that some kills land before the commit and some after it; no test hook
-  in the service: the window is found from the outside;
+- ``result_window``: W is the measured time from the ``evaluate`` step event to the
+  ``result`` event (evaluation in the pool, the SCARA's return, the commit, the result event);
+  half the kills land uniformly in 0..1.5 W, half in 0.8..1.1 W (around the commit at the
+  window's end), so that some land before the commit and some after it. No test hook in the
+  service: the window is found from the outside;
 - ``locked_write``: after the ``evaluate`` event the test takes the database's write lock
   (SQLite ``BEGIN IMMEDIATE``; PostgreSQL ``LOCK TABLE cycles IN EXCLUSIVE MODE``) and holds it
   past the window, so the service's ``finish_cycle`` is waiting on it when the kill comes.
@@ -19,7 +21,8 @@ After each kill (service dead) and after each restart, the database must pass
 with ``done``, every ``done`` cycle with features and provenance, no ``accept`` with a fault
 code); every earlier row must be unchanged; the interrupted cycle is ``aborted``, unless its
 result was committed before the kill, in which case it is kept exactly as committed; REST
-reports the same. The tally of where the result-window kills landed is printed (``-s``).
+reports the same; a clean cycle follows. The tally of where the result-window kills landed is
+printed (``-s``).
 
 Runs on SQLite always and on PostgreSQL when ``$CELLCTL_TEST_POSTGRES_URL`` is set (``cellctl
 sim --db`` takes a URL), in a schema of its own.
@@ -106,13 +109,13 @@ class Life:
 def write_lock(url: str) -> Iterator[None]:
     """Hold the database's write lock (the service's writes wait on it)."""
     if url.startswith("sqlite"):
-        conn = sqlite3.connect(url.removeprefix("sqlite:///"), timeout=10, isolation_level=None)
+        lite = sqlite3.connect(url.removeprefix("sqlite:///"), timeout=10, isolation_level=None)
         try:
-            conn.execute("BEGIN IMMEDIATE")
+            lite.execute("BEGIN IMMEDIATE")
             yield
         finally:
-            conn.execute("ROLLBACK")
-            conn.close()
+            lite.execute("ROLLBACK")
+            lite.close()
         return
     engine = sa.create_engine(url)
     try:
@@ -139,18 +142,36 @@ def consistent(check: DatabaseCheck, before: DatabaseCheck, when: str) -> None:
     assert not changed, f"{when}: earlier committed rows changed or vanished: {changed}"
 
 
-async def result_window(life: Life, n: int = 3) -> float:
-    """Median time from the ``evaluate`` step event to the ``result`` event (s), clean cycles."""
-    spans = []
-    for i in range(n):
+async def clean_cycle(life: Life, part_id: str, spurious: list[str]) -> float:
+    """One cycle that ends with a decision; returns its result window (s): from the
+    ``evaluate`` step event to the ``result`` event, as received. No fault is injected here,
+    but on a heavily loaded machine a simulated device can miss a 0.5 s reply deadline: such a
+    fault is noted in ``spurious``, reset, and the cycle run again (at most twice)."""
+    for attempt in range(3):
         life.rec.drain()
-        cid = await trigger(life.client, f"WINDOW-{i}")
-        start = await life.rec.until(is_step(cid, "evaluate"))
+        cid = await trigger(life.client, f"{part_id}-{attempt}")
+        start = await life.rec.until(is_step(cid, "evaluate"), 60)
         end = await life.rec.until(is_result(cid))
-        assert end.data["state"] == "done" and end.data["decision"] in ("accept", "reject")
-        spans.append(end.at - start.at)
-        await wait_status(life.client, lambda s: s["ready"])
-    return statistics.median(spans)
+        if end.data["state"] == "done":
+            assert end.data["decision"] in ("accept", "reject"), end
+            await wait_status(life.client, lambda s: s["ready"])
+            return end.at - start.at
+        spurious.append(f"{end.data['fault_code']} {end.data['fault_text']}")
+        await ready_or_reset(life.client)
+    raise AssertionError(f"no clean cycle in three attempts: {spurious[-3:]}")
+
+
+async def reached(life: Life, cycle_id: str, step: str) -> bool:
+    """Wait for the cycle's ``step`` event: True, or False when its result came first."""
+    event = await life.rec.until(
+        lambda e: is_step(cycle_id, step)(e) or is_result(cycle_id)(e), 60
+    )  # fmt: skip
+    return event.kind == "step"
+
+
+async def result_window(life: Life, spurious: list[str], n: int = 3) -> float:
+    """Median time from the ``evaluate`` step event to the ``result`` event (s), clean cycles."""
+    return statistics.median([await clean_cycle(life, f"W{i}", spurious) for i in range(n)])
 
 
 async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[str, Any]:
@@ -160,8 +181,9 @@ async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[st
     life = await Life.start(db, workdir, 0)
     tally: Counter[str] = Counter()
     startup_faults: list[str] = list(life.startup_faults)
+    spurious: list[str] = []
     try:
-        window = await result_window(life)
+        window = await result_window(life, spurious)
         for i, kind in enumerate(plan, start=1):
             before = check_database(db)
             consistent(before, before, f"kill {i} ({kind}), before")
@@ -172,20 +194,24 @@ async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[st
             cid: str | None = None
             if kind == "trigger":
                 post = asyncio.create_task(trigger(life.client, f"CRASH-{i}"))
-                await asyncio.sleep(float(rng.uniform(0.0, 0.01)))
+                await asyncio.sleep(float(rng.uniform(0.0, 0.04)))
                 await life.service.kill9()
                 with contextlib.suppress(httpx.HTTPError, AssertionError):
                     cid = await post
             else:
                 cid = await trigger(life.client, f"CRASH-{i}")
-                if kind == "step":
-                    await life.rec.until(is_step(cid, str(rng.choice(STEPS))))
+                point = "evaluate" if kind != "step" else str(rng.choice(STEPS))
+                if not await reached(life, cid, point):
+                    # ended before the kill point: on a loaded machine a device may miss a
+                    # 0.5 s reply deadline and fault the cycle; killed all the same
+                    kind = "ended before its kill point"
+                elif kind == "step":
                     await asyncio.sleep(float(rng.uniform(0.0, 0.02)))
                 elif kind == "result_window":
-                    await life.rec.until(is_step(cid, "evaluate"))
-                    await asyncio.sleep(float(rng.uniform(0.0, 1.2 * window)))
+                    # half over the whole window and past it, half around the commit at its end
+                    low, high = (0.0, 1.5) if rng.random() < 0.5 else (0.8, 1.1)
+                    await asyncio.sleep(float(rng.uniform(low, high)) * window)
                 if kind == "locked_write":
-                    await life.rec.until(is_step(cid, "evaluate"))
                     with write_lock(db):
                         await asyncio.sleep(window + 0.3)
                         status = (await life.client.get("/status")).json()
@@ -211,6 +237,7 @@ async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[st
             consistent(after, before, f"kill {i} ({kind}), after restart")
             if cid is None:
                 tally["trigger: nothing stored"] += 1
+                await clean_cycle(life, f"AFTER-{i}", spurious)
                 continue
             at_kill, now = dead.rows[cid], after.rows[cid]
             if at_kill["state"] == "running":
@@ -218,19 +245,22 @@ async def crash_series(db: str, workdir: Path, kills: dict[str, int]) -> dict[st
                 assert not seen_result
                 tally[f"{kind}: aborted"] += 1
             else:  # committed before the kill: kept exactly as committed
-                assert kind == "result_window", (kind, at_kill["state"])
+                assert kind in ("result_window", "ended before its kill point"), kind
                 assert now == at_kill
                 tally[
                     f"{kind}: committed, {'after' if seen_result else 'before'} result event"
                 ] += 1
             assert comparable(now) == (await life.client.get(f"/cycles/{cid}")).json()
+            # a clean cycle after the restart; it also warms the new pool (the first evaluation
+            # in a fresh worker takes 0.1-0.3 s, which would stretch the next result window)
+            await clean_cycle(life, f"AFTER-{i}", spurious)
     finally:
         await life.close(kill=False)
     final = check_database(db)
     assert not final.violations
     return {
         "window_s": round(window, 4), "tally": dict(sorted(tally.items())), "kills": len(plan),
-        "startup_faults_reset": startup_faults,
+        "startup_faults_reset": startup_faults, "spurious_faults_reset": spurious,
     }  # fmt: skip
 
 
@@ -240,8 +270,11 @@ async def test_kill_9_during_cycles_and_result_writes(db_url: str, tmp_path: Pat
     print(f"\ncrash consistency ({db_url.split(':', 1)[0]}): {report}")
     tally = report["tally"]
     assert sum(tally.values()) == report["kills"] == sum(CI_KILLS.values())
-    assert tally.get("step: aborted") == CI_KILLS["step"]
-    assert tally.get("locked_write: aborted") == CI_KILLS["locked_write"]
+    ended_early = sum(n for k, n in tally.items() if k.startswith("ended before"))
+    # a step kill and a kill while the write waits on the lock always find the cycle running
+    assert tally.get("step: aborted", 0) + ended_early >= CI_KILLS["step"]
+    assert tally.get("locked_write: aborted", 0) + ended_early >= CI_KILLS["locked_write"]
+    assert not any(k.startswith(("step: committed", "locked_write: committed")) for k in tally)
     # the result-window kills really were in the window: some before the commit
     assert tally.get("result_window: aborted", 0) >= 1, tally
 

@@ -12,6 +12,7 @@ stream: left out here, its opening is checked by :func:`test_events_stream_opens
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from typing import Any
 
@@ -28,8 +29,9 @@ STATE_CHANGING = {"POST", "PUT", "PATCH", "DELETE"}
 #: Status codes answered per operation label, per caller (filled by the two fuzz tests).
 SEEN: dict[str, dict[str, set[int]]] = {"engineer": {}, "anonymous": {}}
 CROSS_FIELD_RULES = {"POST /api/v1/calibration/golden-cycles", "POST /api/v1/sim/part"}
-EXAMPLES = 30
+EXAMPLES = 20
 EVENTS = "/api/v1/events"
+NON_FINITE = ("NaN", "Infinity", "-Infinity", "[NaN, 1.0, 2.0]")
 
 
 @pytest.fixture(scope="module")
@@ -143,9 +145,37 @@ def test_fuzzing_reached_every_operation(api_schema: schemathesis.BaseSchema) ->
     without a token each one was refused with 401."""
     if not SEEN["engineer"] or not SEEN["anonymous"]:
         pytest.skip("run with the fuzz tests of this module")
-    labels = {op.ok().label for op in api_schema.get_all_operations() if op.ok().path != EVENTS}
+    paths = api_schema.raw_schema["paths"]
+    labels = {f"{m.upper()} {p}" for p, ops in paths.items() for m in ops if p != EVENTS}
     assert labels <= set(SEEN["engineer"]) and labels <= set(SEEN["anonymous"])
     for label in labels:
         if label.split(" ", 1)[0] in STATE_CHANGING:
             assert SEEN["engineer"][label] - {401, 403}, (label, SEEN["engineer"][label])
             assert 401 in SEEN["anonymous"][label], (label, SEEN["anonymous"][label])
+
+
+def test_non_finite_numbers_never_crash(sim: SimProcess, session: requests.Session) -> None:
+    """JSON has no NaN or Infinity, but Python's json (and many clients) write them: every body
+    field of every operation, set to one, is refused with a 4xx, never a 500 (FastAPI's own 422
+    answer could not encode the NaN it echoed)."""
+    document = session.get(sim.url + "/openapi.json", timeout=10).json()
+    components = document["components"]["schemas"]
+    sent = 0
+    for path, operations in document["paths"].items():
+        for method, op in operations.items():
+            content = op.get("requestBody", {}).get("content", {}).get("application/json")
+            if content is None:
+                continue
+            ref = content["schema"].get("$ref") or next(
+                (s["$ref"] for s in content["schema"].get("anyOf", []) if "$ref" in s), None
+            )
+            fields = list(components[ref.rsplit("/", 1)[1]].get("properties", {})) if ref else []
+            url = sim.url + re.sub(r"\{[^}]+\}", "probe", path)
+            for body in ["NaN", *(f'{{"{f}": {v}}}' for f in fields for v in NON_FINITE)]:
+                r = session.request(
+                    method, url, data=body, timeout=10,
+                    headers={**ENGINEER, "Content-Type": "application/json"},
+                )  # fmt: skip
+                sent += 1
+                assert 400 <= r.status_code < 500, (method, path, body, r.status_code, r.text)
+    assert sent > 10

@@ -99,6 +99,8 @@ def ci_soak(tmp_path_factory: pytest.TempPathFactory) -> SoakRun:
 
 @pytest.mark.timeout(600)
 def test_short_soak(ci_soak: SoakRun) -> None:
+    shown = ("accepted_by_rest", "accept", "reject", "fault", "aborted", "kills", "faults_exposed")
+    print("\nsoak:", {k: ci_soak.figures[k] for k in shown}, ci_soak.figures["faults_by_code"])
     assert_passed(ci_soak)
     assert_consistent_with_log_and_db(ci_soak)
     fig = ci_soak.figures

@@ -70,13 +70,28 @@ class Service:
         self.app, self.client, self.settings = app, client, settings
 
 
+_CALIBRATIONS: dict[int, tuple[Any, Any]] = {}
+
+
+def _world_calibration(hw: SimHardware) -> Any:
+    """calibrate_sim_world of ``hw``'s world, computed once per world: it is deterministic, and
+    computing it between a stop and a restart (1.8 s under load) would outlast the simulated
+    PLC's 1 s host watchdog and latch a heartbeat alarm that the test did not mean to cause."""
+    key = id(hw.world)
+    cached = _CALIBRATIONS.get(key)
+    if cached is None or cached[0] is not hw.world:
+        cached = (hw.world, calibrate_sim_world(hw.world, SEED))
+        _CALIBRATIONS[key] = cached
+    return cached[1]
+
+
 async def start_service(
     hw: SimHardware, db: Path | str, **overrides: Any
 ) -> AsyncGenerator[Service, None]:
     """The app on ``hw`` with its lifespan running. ``db``: a SQLite file path or a database URL
     (e.g. the PostgreSQL test server's)."""
     settings = sim_settings(db_url=str(db), evaluation_workers=0, **overrides)
-    app = create_app(settings, hardware_for(hw), calibration=calibrate_sim_world(hw.world, SEED))
+    app = create_app(settings, hardware_for(hw), calibration=_world_calibration(hw))
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://cell") as client:

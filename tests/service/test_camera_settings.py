@@ -61,9 +61,7 @@ def test_defaults_are_the_sweep_sequencers() -> None:
         ({"sweep": {"pad_step_mm": float("nan")}}, r"sweep\.pad_step_mm"),
     ],
 )
-def test_bad_camera_and_sweep_settings_are_refused(
-    overrides: dict[str, Any], message: str
-) -> None:
+def test_bad_camera_and_sweep_settings_are_refused(overrides: dict[str, Any], message: str) -> None:
     with pytest.raises(SettingsError, match=message):
         load_settings(None, **overrides)
 
@@ -89,8 +87,11 @@ def test_toml_and_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setenv("CELLCTL_CAMERA__GRAB_TIMEOUT_S", "3.5")
     settings = load_settings(path)
     cam = settings.camera
-    assert (cam.cti_file, cam.device, cam.exposure_us) == ("/opt/sdk/lib/producer.cti",
-                                                           "40123456", 800)  # fmt: skip
+    assert (cam.cti_file, cam.device, cam.exposure_us) == (
+        "/opt/sdk/lib/producer.cti",
+        "40123456",
+        800,
+    )
     assert cam.grab_timeout_s == 3.5
     keywords = settings.sweep_keywords()
     assert keywords == {

@@ -17,18 +17,31 @@ import httpx
 import numpy as np
 
 from cellctl.calibration.calfile import Calibration
+from cellctl.sequencer.faults import FaultCode
 from cellctl.service.app import create_app
 from cellctl.service.routers.calibration import RESTART_TEXT
 from cellctl.service.settings import sim_settings
 from cellctl.service.sim_calibration import calibrate_sim_world
 from drivers.sim.hardware import SimHardware
-from tests.service.conftest import ENGINEER, SEED, Service, hardware_for, wait_status
+from tests.service.conftest import ENGINEER, PLC, SEED, Service, hardware_for, wait_status
 from tests.service.test_calibration_api import GOLDEN, audit, golden_run
 
 SUMMARY_KEYS = {
     "golden_cycle_id", "state", "started_at", "finished_at", "drift_max_mm", "drift_limit_mm",
     "drift_alarm", "rms_before_mm", "rms_after_mm", "activated", "deviations_mm",
 }  # fmt: skip
+
+
+_CALIBRATIONS: dict[tuple[int, int], Calibration] = {}
+
+
+def world_calibration(hw: SimHardware, seed: int = SEED) -> Calibration:
+    """The simulated world's calibration (as `cellctl sim` computes it at every start; the same
+    each time), computed once: a restart then takes well under the PLC's host watchdog."""
+    key = (hw.world.seed, seed)
+    if key not in _CALIBRATIONS:
+        _CALIBRATIONS[key] = calibrate_sim_world(hw.world, seed)
+    return _CALIBRATIONS[key]
 
 
 @asynccontextmanager
@@ -38,12 +51,18 @@ async def running(
     """One life of the service on ``db`` (its lifespan), ready. ``calibration``: the configured
     one (default: the simulated world's, the same on every start)."""
     settings = sim_settings(db_url=str(db), evaluation_workers=0)
-    cal = calibration if calibration is not None else calibrate_sim_world(hw.world, SEED)
+    cal = calibration if calibration is not None else world_calibration(hw)
     app = create_app(settings, hardware_for(hw), calibration=cal)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://cell") as client:
-            await wait_status(client, lambda st: st["ready"])
+            status = await wait_status(client, lambda st: st["ready"] or st["fault_code"])
+            if not status["ready"]:
+                # A restart slower than the PLC's host watchdog (1 s; a loaded machine) finds
+                # alarm 210 latched, as on a real cell after an outage: reset, as a PLC would.
+                assert status["fault_code"] == int(FaultCode.HEARTBEAT_LOST), status
+                assert (await client.post("/api/v1/reset", headers=PLC)).status_code == 202
+                await wait_status(client, lambda st: st["ready"])
             yield Service(app, client, settings)
 
 
@@ -62,6 +81,7 @@ async def test_history_baseline_and_activation_survive_restarts(
     sim: SimHardware, tmp_path: Path
 ) -> None:
     db = tmp_path / "cell.sqlite"
+    other = calibrate_sim_world(sim.world, SEED + 1)  # for restart 2, computed beforehand
     async with running(sim, db) as s:
         c = s.client
         configured = (await c.get("/api/v1/calibration")).json()
@@ -123,7 +143,6 @@ async def test_history_baseline_and_activation_survive_restarts(
 
     # Restart 2 with another configured calibration (a new calibration file was deployed):
     # it wins; the stored activation is not restored, and says so in the audit log.
-    other = calibrate_sim_world(sim.world, SEED + 1)
     async with running(sim, db, calibration=other) as s:
         c = s.client
         active = (await c.get("/api/v1/calibration")).json()

@@ -9,6 +9,7 @@ Real SimHardware (thread), real drivers over TCP and a pty, SQLite file, the app
 from __future__ import annotations
 
 import asyncio
+import json
 from typing import Any
 
 import httpx
@@ -47,16 +48,32 @@ async def plc_resets(c: httpx.AsyncClient) -> list[dict[str, Any]]:
     return [e for e in r.json()["entries"] if e["action"] == "cell.reset"]
 
 
-async def fault_mid_cycle(c: httpx.AsyncClient, fault: str) -> str:
-    """Trigger a cycle and inject ``fault`` once it measures; its id after it ended."""
-    cycle_id = (await c.post("/api/v1/cycles", json={"part_id": "R1"}, headers=PLC)).json()[
-        "cycle_id"
-    ]
-    await wait_status(c, lambda s: s["cycle_id"] == cycle_id)
-    await asyncio.sleep(0.2)  # into the cycle's motion
-    assert (await c.post("/api/v1/sim/faults", json={"fault": fault}, headers=PLC)).is_success
-    await wait_status(c, lambda s: s["last_cycle_id"] == cycle_id)
-    return str(cycle_id)
+async def fault_mid_cycle(service: Service, sim: SimHardware, fault: str, step: str = "P3") -> str:
+    """Trigger a cycle and inject ``fault`` when it starts step ``step`` (from the events hub);
+    the cycle's id once it has ended."""
+    c = service.client
+    injected = asyncio.Event()
+
+    async def listen() -> None:
+        async for frame in service.app.state.hub.stream():
+            if "event: step" not in frame:
+                continue
+            data = json.loads(frame.split("data: ", 1)[1])
+            if data.get("step") == step:
+                sim.faults.inject(fault)
+                injected.set()
+                return
+
+    listener = asyncio.create_task(listen())
+    await asyncio.sleep(0)  # subscribed before the trigger
+    try:
+        r = await c.post("/api/v1/cycles", json={"part_id": "R1"}, headers=PLC)
+        cycle_id = str(r.json()["cycle_id"])
+        await wait_status(c, lambda s: s["last_cycle_id"] == cycle_id)
+    finally:
+        listener.cancel()
+    assert injected.is_set(), f"the cycle never reached {step}"
+    return cycle_id
 
 
 async def test_fault_then_reset_button_then_a_clean_cycle(
@@ -69,7 +86,7 @@ async def test_fault_then_reset_button_then_a_clean_cycle(
     assert status["ready"] and status["state"] == "ready"
     assert await plc_resets(c) == []
 
-    faulted = await fault_mid_cycle(c, "axis_alarm")
+    faulted = await fault_mid_cycle(service, sim, "axis_alarm")
     record = (await c.get(f"/api/v1/cycles/{faulted}")).json()
     assert record["state"] == "fault" and record["fault_code"] == 3 and record["decision"] is None
     assert (await c.get("/api/v1/status")).json()["state"] == "fault"
@@ -107,7 +124,7 @@ async def test_fault_then_reset_button_then_a_clean_cycle(
 
 async def test_reset_button_after_an_estop_rehomes(service: Service, sim: SimHardware) -> None:
     c = service.client
-    await fault_mid_cycle(c, "estop")
+    await fault_mid_cycle(service, sim, "estop")
     assert (await c.get("/api/v1/status")).json()["state"] == "estop"
     assert (await c.delete("/api/v1/sim/faults", headers=PLC)).is_success
     await press(c, sim)

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cellctl.calibration.calfile import Calibration
-from cellctl.service.app import CellHardware, create_app, hardware_from_settings
+from cellctl.service.app import CellHardware, create_app
 from cellctl.service.settings import SettingsError, load_settings, sim_settings
 from cellctl.service.sim_calibration import calibrate_sim_sensor, calibrate_sim_world
 from cellctl.vision.sensor_calibration import SensorCalibration
@@ -115,9 +115,8 @@ async def test_sweep_cycle_through_rest_agrees_with_truth(client: httpx.AsyncCli
 
 
 def test_serve_refuses_sweep_without_a_camera_path() -> None:
-    settings = load_settings(None, measurement="sweep")
-    with pytest.raises(SettingsError, match="camera path is not configured"):
-        hardware_from_settings(settings)
+    with pytest.raises(SettingsError, match=r"camera\.cti_file"):
+        load_settings(None, measurement="sweep")
 
 
 def test_unknown_measurement_is_refused() -> None:

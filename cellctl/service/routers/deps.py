@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from pydantic import BeforeValidator
 
 from cellctl.persistence.store import ResultStore
@@ -54,3 +58,22 @@ def _iso_8601(value: Any) -> Any:
 
 #: A date-time parameter given in ISO 8601 only (never Unix seconds).
 IsoDateTime = Annotated[datetime, BeforeValidator(_iso_8601)]
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)  # "nan", "inf": JSON has no such numbers
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+async def validation_error_answer(request: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's 422 for a request that fails validation (same ``{"detail": [errors]}``), but
+    with non-finite numbers of the echoed input as strings: a body such as ``{"part_id": NaN}``
+    (Python's json reads it) made the default answer fail to encode, a 500."""
+    assert isinstance(exc, RequestValidationError)
+    detail = _finite(jsonable_encoder(exc.errors()))
+    return JSONResponse({"detail": detail}, status_code=422)

@@ -12,6 +12,7 @@ let stream = null;
 let lastHeartbeatEventAt = 0;
 let lastPollAt = 0;
 let polling = false;
+let requested = null; // the cycle id of the last result fetched (or being fetched)
 
 function noteHeartbeat(value) {
   if (value === undefined || value === null) return;
@@ -51,6 +52,9 @@ function applyCell(cell) {
 
 /** Fetch the full cycle object and publish it as the last result. */
 export async function loadResult(cycleId) {
+  // the status change and the result event both announce a finished cycle: fetch it once
+  if (cycleId === requested) return;
+  requested = cycleId;
   try {
     const record = await api(`/cycles/${encodeURIComponent(cycleId)}`);
     // answers may cross: never replace a newer cycle by an older one
@@ -58,7 +62,7 @@ export async function loadResult(cycleId) {
     state.lastResult = record;
     emit("result", record);
   } catch {
-    /* the next status or result event tries again */
+    requested = null; // the next status or result event tries again
   }
 }
 

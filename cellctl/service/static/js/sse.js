@@ -92,7 +92,7 @@ export class EventStream {
             try { data = JSON.parse(msg.data); } catch { /* keep the text */ }
             this.onEvent(msg.event, data, msg.id);
           },
-          (ms) => { this.baseDelay = ms; },
+          (ms) => { this.baseDelay = ms; delay = ms; },
         );
         const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
         for (;;) {
