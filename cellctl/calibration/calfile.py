@@ -425,10 +425,9 @@ def _parse_document(doc: Any, where: str, expected_l0_mm: float | None) -> Calib
     source = rd.obj(rd.key(doc, "source", "the calibration file"), "source")
     extra = {k: v for k, v in doc.items() if k not in KNOWN_SECTIONS}
     sensor = extra.get(SENSOR_SECTION)
-    # A section that says it is a sensor calibration is checked whole. One without the format
-    # mark (written before the section was specified) is kept as is, and refused by
-    # SensorCalibration.from_json when a sweep cycle needs it.
-    if isinstance(sensor, dict) and "format" in sensor:
+    # The sensor section is checked whole at load, so that a broken one is refused when the
+    # file is read, not later when a sweep cycle or the service start needs it.
+    if isinstance(sensor, dict):
         _check_sensor_section(rd, sensor)
     elif sensor is not None and not isinstance(sensor, dict):
         raise rd.fail(f"sensor must be a JSON object, got {type(sensor).__name__}")

@@ -16,6 +16,7 @@ from cellctl.persistence.errors import PersistenceError
 
 #: Environment variable with the database URL (the service's setting ``db_url``).
 DB_URL_ENV = "CELLCTL_DB_URL"
+_SQLITE_HEADER = b"SQLite format 3\x00"
 
 
 def parse_since(text: str) -> datetime:
@@ -43,6 +44,13 @@ def _cmd_results_export(args: argparse.Namespace) -> int:
         path = Path(url.removeprefix("sqlite:///"))
         if not path.is_file():  # do not create an empty database by exporting from it
             raise PersistenceError(f"no SQLite database at {path}")
+        # Checked before any connection: opening a 0-byte or foreign file would turn it into
+        # a (WAL-mode) SQLite database, and an export must not change anything.
+        with path.open("rb") as f:
+            header = f.read(len(_SQLITE_HEADER))
+        if header != _SQLITE_HEADER:
+            what = "an empty file" if not header else "not a SQLite database"
+            raise PersistenceError(f"{path} is {what}: nothing exported, the file is untouched")
     engine = make_engine(url)
     try:
         check_schema(engine)
@@ -50,7 +58,12 @@ def _cmd_results_export(args: argparse.Namespace) -> int:
     finally:
         engine.dispose()
     if args.out:
-        Path(args.out).write_text(text, encoding="utf-8")
+        from cellctl.calibration.calfile import write_atomically
+
+        try:  # temp file + rename: a failed export never leaves a truncated --out behind
+            write_atomically(Path(args.out), text.encode("utf-8"))
+        except OSError as exc:
+            raise PersistenceError(f"cannot write --out {args.out}: {exc.strerror or exc}") from exc
     else:
         sys.stdout.write(text)
     return 0

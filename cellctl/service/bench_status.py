@@ -472,14 +472,26 @@ def _running_cell(
 
 
 def _wait_ready(port: int) -> None:
+    """Until /status says ready. A start-up fault (e.g. the PLC's host-heartbeat watchdog
+    tripped while the machine was starved of CPU) is reset like a PLC would, once a second."""
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     last: Any = None
+    reset_at = 0.0
     while time.monotonic() < deadline:
         with contextlib.suppress(OSError, http.client.HTTPException, ValueError):
             conn = http.client.HTTPConnection(LOOPBACK, port, timeout=5)
             try:
                 conn.request("GET", STATUS_PATH)
                 last = json.loads(conn.getresponse().read())
+                if (
+                    isinstance(last, dict)
+                    and last.get("state") == "fault"
+                    and time.monotonic() - reset_at > 1.0
+                ):
+                    reset_at = time.monotonic()
+                    auth = {"Authorization": f"Bearer {PLC_TOKEN}"}
+                    conn.request("POST", "/api/v1/reset", body=b"", headers=auth)
+                    conn.getresponse().read()
             finally:
                 conn.close()
             if isinstance(last, dict) and last.get("ready"):

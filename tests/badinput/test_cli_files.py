@@ -160,7 +160,7 @@ def test_results_export_bad_databases(tmp_path: Path, capsys: pytest.CaptureFixt
     garbage.write_bytes(b"this is not a database" * 10)
     for db, needle in [
         (tmp_path / "absent.sqlite", "no SQLite database at"),
-        (garbage, "file is not a database"),
+        (garbage, "not a SQLite database"),
     ]:
         before = FileState.of(db)
         run = run_cli(capsys, ["results", "export", "--since", "2026-01-01", "--db", str(db)])
@@ -169,12 +169,6 @@ def test_results_export_bad_databases(tmp_path: Path, capsys: pytest.CaptureFixt
     assert not (tmp_path / "absent.sqlite").exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="an empty (0-byte) file is refused with exit 2, but make_engine's WAL pragma has "
-    "already turned it into a SQLite database: export is not read-only there (reported to "
-    "the lead; owner: persistence)",
-)
 def test_results_export_empty_file_is_not_written(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -182,7 +176,7 @@ def test_results_export_empty_file_is_not_written(
     empty.write_bytes(b"")
     before = FileState.of(empty)
     run = run_cli(capsys, ["results", "export", "--since", "2026-01-01", "--db", str(empty)])
-    assert_bad_input(run, "start the service once to migrate it")
+    assert_bad_input(run, "is an empty file")
     assert FileState.of(empty) == before
 
 
@@ -197,11 +191,6 @@ def migrated_db(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cellctl/persistence/cli.py writes --out with Path.write_text: an unwritable --out "
-    "is an internal error (exit 1), not exit 2 (reported to the lead; owner: persistence)",
-)
 def test_results_export_unwritable_out(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], migrated_db: Path
 ) -> None:

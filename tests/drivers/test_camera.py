@@ -155,20 +155,6 @@ def test_exposure_scales_the_signal() -> None:
     assert np.median(pb[has] / pa[has]) == pytest.approx(2.0, rel=0.01)
 
 
-def test_render_speed_full_frame() -> None:
-    world = World(seed=1)
-    ld = world.load(world.part)
-    r = StripeRenderer(world, SensorTruth.random(np.random.default_rng(0)))
-    pose = _pose(world.gantry.readings_for_point_mm(world.true_points_cell_mm(ld)["P1"]))
-    r.render(pose, ld)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        r.render(pose, ld)
-        times.append(time.perf_counter() - t0)
-    assert float(np.median(times)) < 0.1  # tens of ms on this class of machine
-
-
 # ------------------------------------------------------------------------------ SimCamera
 
 

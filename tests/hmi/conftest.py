@@ -47,30 +47,6 @@ def _time_scale(module: Any) -> float:
     return float(getattr(module, "SIM_TIME_SCALE", 50))
 
 
-@pytest.fixture(scope="session")
-def sim_launches(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[dict[str, SimProcess]]:
-    """One ``cellctl sim`` per selected test module, all launched at once (their start-up
-    calibrations overlap instead of adding up), each with its own SQLite file."""
-    modules = {item.module.__name__: item.module for item in request.session.items
-               if item.module is not None and item.module.__name__.startswith("tests.hmi.")}  # fmt: skip
-    launched = {
-        name: SimProcess(
-            tmp_path_factory.mktemp("hmi") / "cell.sqlite",
-            seed=5,
-            time_scale=_time_scale(module),
-            wait=False,
-        )
-        for name, module in modules.items()
-    }
-    try:
-        yield launched
-    finally:
-        for p in launched.values():
-            p.stop()
-
-
 @pytest.fixture(scope="module")
 def sim(
     request: pytest.FixtureRequest,

@@ -105,15 +105,15 @@ def test_unknown_sections_are_kept_and_checked(
 ) -> None:
     cal, _ = calibration
     doc = saved_doc(cal, tmp_path)
-    doc["sensor"] = {"camera": {"fx_px": 1200.0}, "hand_eye": None}
-    path = write_doc(tmp_path / "with_sensor.json", doc)
+    doc["future"] = {"camera": {"fx_px": 1200.0}, "hand_eye": None}
+    path = write_doc(tmp_path / "with_future.json", doc)
     back = load_calibration(path)
-    assert back.extra_sections == {"sensor": {"camera": {"fx_px": 1200.0}, "hand_eye": None}}
+    assert back.extra_sections == {"future": {"camera": {"fx_px": 1200.0}, "hand_eye": None}}
     again = tmp_path / "again.json"
     save_calibration(back, again)
-    assert json.loads(again.read_text())["sensor"] == doc["sensor"]
+    assert json.loads(again.read_text())["future"] == doc["future"]
     # the section is covered by the checksum
-    doc["sensor"]["camera"]["fx_px"] = 1201.0
+    doc["future"]["camera"]["fx_px"] = 1201.0
     write_doc(path, doc, fix_checksum=False)
     with pytest.raises(CalibrationFileError, match="checksum mismatch"):
         load_calibration(path)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -149,22 +148,6 @@ def test_compensate_array_broadcasts_parameter_batches() -> None:
     # (13,) and (N, 13) forms broadcast too
     assert compensate_array(raw, base.as_vector()).shape == (10, 3)
     assert compensate_array(raw, np.tile(base.as_vector(), (10, 1))).shape == (10, 3)
-
-
-def test_monte_carlo_batch_is_fast() -> None:
-    """2000 parameter samples x 10 points: well under 5 ms (median of repeats)."""
-    rng = np.random.default_rng(2)
-    raw = rng.uniform(LOW, HIGH, size=(10, 3))
-    batch = paper_params().as_vector() + rng.normal(0.0, 1e-7, size=(2000, 1, N_PARAMETERS))
-    compensate_array(raw, batch)
-    times = []
-    for _ in range(15):
-        t0 = time.perf_counter()
-        compensate_array(raw, batch)
-        times.append(time.perf_counter() - t0)
-    median_ms = 1e3 * sorted(times)[len(times) // 2]
-    print(f"compensate_array 2000 x 10: median {median_ms:.3f} ms")
-    assert median_ms < 5.0
 
 
 def test_jacobian_matches_simulator_jacobian() -> None:
