@@ -701,10 +701,15 @@ class SoakRunner:
             r = await self._request(
                 "POST", "/sim/faults", what="fault_inject", json={"fault": fault.name}, headers=PLC
             )
-            assert self.client is not None
-            marker = await event_marker(self.client)
-        except (_Restarted, httpx.HTTPError, SoakError):
-            return
+        except _Restarted:
+            return  # the service died: the fault died with its world
+        marker: int | None = None
+        client = self.client
+        with contextlib.suppress(httpx.HTTPError, SoakError, RuntimeError):
+            # no marker (the service died meanwhile, or the stream failed): the analysis
+            # then counts the fault as active from the step that triggered it (conservative)
+            if client is not None:
+                marker = await event_marker(client)
         self.log.write("fault_inject", gen=gen, cycle_id=cycle_id, fault=fault.name,
                        step=fault.step, at_event=event.id, marker=marker,
                        status_code=r.status_code)  # fmt: skip
@@ -847,6 +852,7 @@ class SoakFigures:
     faults_exposed: int = 0
     uncertain_fault_timing: int = 0
     uncertain_accepts: int = 0
+    decided_with_late_fault: int = 0
     exposed_ended_in_fault: int = 0
     exposed_rejected: int = 0
     kills: int = 0
@@ -916,7 +922,7 @@ def exposures(
             for i, step in steps.get((r["gen"], r["cycle_id"]), []):
                 if i <= r["at_event"] or not devices & step_devices(step):
                     continue
-                if i > r["marker"]:
+                if i > (r["at_event"] if r["marker"] is None else r["marker"]):
                     certain.setdefault(r["cycle_id"], []).append(f"{r['fault']} active from {step}")
                     break
                 maybe = maybe or f"{r['fault']} maybe active from {step}"
@@ -1210,6 +1216,17 @@ def analyse(
         if cid not in exposed
     ]
     fig.uncertain_fault_timing = len(details["uncertain_fault_timing"])
+    # a fault that landed inside a step, after its start, with no later step on its device:
+    # not exposed by the definition (the device may already have been done); listed
+    details["decided_with_late_fault"] = [
+        f"{r['cycle_id']}: {(db.rows.get(r['cycle_id']) or {}).get('decision')} with "
+        f"{r['fault']} injected at {r['step']}"
+        for r in records
+        if r["kind"] == "fault_inject" and r["fault"] in FAULT_DEVICES
+        and (db.rows.get(r["cycle_id"]) or {}).get("decision")
+        and r["cycle_id"] not in exposed and r["cycle_id"] not in possible
+    ]  # fmt: skip
+    fig.decided_with_late_fault = len(details["decided_with_late_fault"])
     fig.uncertain_accepts = sum(
         (db.rows.get(cid) or {}).get("decision") == "accept"
         for cid in possible
@@ -1263,6 +1280,7 @@ def format_table(fig: SoakFigures, header: str = "") -> str:
         ("  of which rejected", fig.exposed_rejected),
         ("cycles with a fault of uncertain timing", fig.uncertain_fault_timing),
         ("  of which accepted", fig.uncertain_accepts),
+        ("decided, fault set after its last step began", fig.decided_with_late_fault),
         ("kills (SIGKILL)", fig.kills),
     ]
     rows += [(f"  at {m}", n) for m, n in sorted(fig.kills_by_moment.items())]

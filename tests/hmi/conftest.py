@@ -49,27 +49,27 @@ def _time_scale(module: Any) -> float:
 
 @pytest.fixture(scope="module")
 def sim(
-    request: pytest.FixtureRequest,
-    sim_launches: dict[str, SimProcess],
-    tmp_path_factory: pytest.TempPathFactory,
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[SimProcess]:
-    """The ``cellctl sim`` of this test module (its SIM_TIME_SCALE, default 50, sets the
-    speed), stopped when the module ends."""
-    p = sim_launches.get(request.module.__name__) or SimProcess(
-        tmp_path_factory.mktemp("hmi") / "cell.sqlite",
-        seed=5,
-        time_scale=_time_scale(request.module),
-    )
+    """``cellctl sim`` for one test module, on its own SQLite file; the module's
+    SIM_TIME_SCALE (default 50) sets the speed, its SIM_LAUNCHER (default ``cellctl sim``) the
+    program. One at a time: a second simulated cell
+    calibrating at start would starve the first one's watchdog heartbeats on 2 cores."""
+    db = tmp_path_factory.mktemp("hmi") / "cell.sqlite"
+    launcher = tuple(getattr(request.module, "SIM_LAUNCHER", ("cellctl", "sim")))
+    p = SimProcess(db, seed=5, time_scale=_time_scale(request.module), launcher=launcher)
     try:
-        p.wait_started()
         yield p
     finally:
         p.stop()
 
 
 @pytest.fixture(scope="module")
-def rest(sim: SimProcess) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=sim.url + "/api/v1", timeout=15) as c:
+def rest(request: pytest.FixtureRequest, sim: SimProcess) -> Iterator[httpx.Client]:
+    """REST on the module's cell; the module's REST_HEADERS (default none: open reads) go
+    with every request."""
+    headers = dict(getattr(request.module, "REST_HEADERS", {}))
+    with httpx.Client(base_url=sim.url + "/api/v1", timeout=15, headers=headers) as c:
         wait_status(c, lambda s: s["ready"], 30)
         yield c
 

@@ -36,9 +36,19 @@ def find_chromium() -> str | None:
 class SimProcess:
     """``python -m cellctl sim`` on a free loopback port with its own SQLite file."""
 
-    def __init__(self, db: Path, *, seed: int = 5, time_scale: float = 50.0, wait: bool = True):
+    def __init__(
+        self,
+        db: Path,
+        *,
+        seed: int = 5,
+        time_scale: float = 50.0,
+        wait: bool = True,
+        launcher: tuple[str, ...] = ("cellctl", "sim"),
+    ):
+        """``launcher``: the module and arguments after ``python -m`` (``cellctl sim``, or
+        ``tests.hmi.protected_sim`` for a cell with protected reads)."""
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "cellctl", "sim", "--port", "0", "--db", str(db),
+            [sys.executable, "-m", *launcher, "--port", "0", "--db", str(db),
              "--seed", str(seed), "--time-scale", str(time_scale)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip

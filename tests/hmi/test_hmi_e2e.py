@@ -94,8 +94,13 @@ def test_rejected_part_names_the_failed_feature(
         (c["feature_id"], c["axis"]): c["usl_mm"]
         for c in rest.get("/spc").json()["characteristics"]
     }
-    r = rest.post("/sim/part", json={"deviations": {"P3": [1.2, 0.0, 0.0]}}, headers=PLC)
-    assert r.status_code == 200, r.text
+    # the part is loaded from the simulation page's deviation form
+    h = hmi(role="plc")
+    page = h.open("sim")
+    page.fill("#sim-dev-P3-x", "1.2")
+    page.click("#sim-dev-form button[type=submit]")
+    expect(page.locator("#sim-message")).to_contain_text("explicit deviations loaded")
+    expect(page.locator('#sim-truth tr[data-feature="P3"]')).to_be_visible()
     truth = rest.get("/sim/truth").json()["features"]
     clearly_out = {
         f["id"]
@@ -115,8 +120,7 @@ def test_rejected_part_names_the_failed_feature(
     }
     assert clearly_out, f"the loaded part is not clearly out anywhere: {truth}"
 
-    h = hmi(role="plc")
-    page = h.open()
+    h.go("live")
     record = run_cycle(rest, "REJ-1")
     assert record["decision"] == "reject"
     expect_result(page, "REJ-1")

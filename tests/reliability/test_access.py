@@ -387,3 +387,20 @@ def test_the_hmi_sends_no_token_in_urls() -> None:
     assert re.search(r"Authorization\s*:\s*['\"]Bearer ['\"]\s*\+", sent), "no bearer header"
     for page in STATIC.rglob("*.html"):
         assert not token_leaks(page.read_text("utf-8")), page
+
+
+def test_token_table_keeps_digests_and_compares_every_entry() -> None:
+    """The table holds SHA-256 digests, not the tokens, and finds each role's token; a token
+    that differs by one character, a prefix or a longer one finds nothing."""
+    from cellctl.service.auth import Role, TokenTable
+    from cellctl.service.settings import TokenEntry
+
+    table = TokenTable(
+        [TokenEntry(name=f"a-{r}", role=r, token=t) for r, t in TOKENS.items()]  # type: ignore[arg-type]
+    )
+    assert all(t not in repr(vars(table)) for t in TOKENS.values())
+    for role, token in TOKENS.items():
+        found = table.identify(token)
+        assert found is not None and found.role == Role[role] and found.name == f"a-{role}"
+        for near in (token[:-1], token + "0", token[:-1] + "x", token.upper(), ""):
+            assert table.identify(near) is None, near

@@ -92,8 +92,13 @@ class Life:
                                          name=f"life-{n:03d}")  # fmt: skip
         client = httpx.AsyncClient(base_url=service.url + "/api/v1", timeout=15)
         life = cls(service, client, EventRecorder(client))
-        life.startup_faults = await ready_or_reset(client)
-        await life.rec.__aenter__()
+        try:
+            life.startup_faults = await ready_or_reset(client)
+            await life.rec.__aenter__()
+        except BaseException:  # never leave a service running behind a failed test
+            await client.aclose()
+            await service.stop()
+            raise
         return life
 
     async def close(self, kill: bool) -> None:

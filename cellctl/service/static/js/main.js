@@ -3,7 +3,7 @@
 import { api, clearToken, getToken, has, loadCapabilities } from "./api.js";
 import { fill, h, message } from "./dom.js";
 import { refreshAlarms, snapshot, startLive, startTicker } from "./live.js";
-import { can, emit, on, state } from "./store.js";
+import { can, emit, on, readsAllowed, state } from "./store.js";
 import { initTopbar } from "./topbar.js";
 import * as cellPage from "./pages/cell.js";
 import * as historyPage from "./pages/history.js";
@@ -49,6 +49,12 @@ function route() {
   const main = document.getElementById("main");
   const { name, args } = parseHash();
   updateNav();
+  if (!readsAllowed() && name !== "login") {
+    // reads are protected and nobody is logged in: ask for a token instead of collecting 401s
+    fill(main, h("section", { class: "panel" }, h("h1", {}, "Log in"),
+      h("p", {}, "Reads are protected on this cell. ", h("a", { href: "#/login" }, "Log in with a token"), " to see it.")));
+    return;
+  }
   try {
     const result = ROUTES[name].render(main, { route: name, args });
     cleanup = typeof result === "function" ? result : null;

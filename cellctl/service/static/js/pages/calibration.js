@@ -30,19 +30,25 @@ function paramTable(run) {
     }))));
 }
 
+/** mm with 4 decimals, or 2 significant digits below 0.001 (a tiny drift limit stays visible). */
+function mm(v) {
+  if (!Number.isFinite(v)) return "-";
+  return v !== 0 && Math.abs(v) < 1e-3 ? v.toPrecision(2) : v.toFixed(4);
+}
+
 function maxAbs(deviations) {
   const values = Object.values(deviations || {}).flat().filter(Number.isFinite).map(Math.abs);
   return values.length ? Math.max(...values) : null;
 }
 
-/** Per golden run (oldest first): the drift since the previous run (the alarm's quantity, with
- *  its limit) and the largest |deviation| of the golden sample under the active calibration. */
+/** Per golden run (oldest first): the max drift since the previous run (the alarm's quantity)
+ *  against the drift limit. (The golden sample's own deviations from nominal are in the table:
+ *  they are the sample's shape, not drift.) */
 function driftChart(runs) {
   const pts = runs.slice().reverse();
   const W = 640, H = 230, L = 56, R = 70, T = 12, B = 30;
   const limit = runs.length ? runs[0].drift_limit_mm : null;
-  const dev = pts.map((r) => maxAbs(r.deviations_mm));
-  const all = pts.map((r) => r.drift_max_mm).concat(dev, [limit]).filter(Number.isFinite);
+  const all = pts.map((r) => r.drift_max_mm).concat([limit]).filter(Number.isFinite);
   const hi = Math.max(...all, 0.01) * 1.15;
   const n = Math.max(pts.length, 2);
   const X = (i) => L + (pts.length === 1 ? 0.5 : i / (n - 1)) * (W - L - R);
@@ -55,9 +61,9 @@ function driftChart(runs) {
   }
   if (Number.isFinite(limit)) {
     svg.append(s("line", { x1: L, x2: W - R, y1: Y(limit), y2: Y(limit), stroke: "#b3261e", "stroke-width": 1.5, class: "drift-limit" }),
-      s("text", { x: W - R + 4, y: Y(limit) + 4, "font-size": 11, fill: "#b3261e" }, `limit ${num(limit, 3)}`));
+      s("text", { x: W - R + 4, y: Y(limit) + 4, "font-size": 11, fill: "#b3261e" }, `limit ${mm(limit)}`));
   }
-  const series = (values, colour, cls, shape) => {
+  const series = (values, colour, cls) => {
     const idx = values.map((v, i) => [i, v]).filter(([, v]) => Number.isFinite(v));
     if (idx.length > 1) {
       svg.append(s("polyline", { points: idx.map(([i, v]) => `${X(i)},${Y(v)}`).join(" "), fill: "none", stroke: colour }));
@@ -65,19 +71,15 @@ function driftChart(runs) {
     for (const [i, v] of idx) {
       const r = pts[i];
       const fill = cls === "drift" && r.drift_alarm ? "#b3261e" : colour;
-      const title = s("title", {}, `${time(r.finished_at)}: ${num(v, 4)} mm`);
-      svg.append(shape === "square"
-        ? s("rect", { x: X(i) - 4, y: Y(v) - 4, width: 8, height: 8, fill, class: cls }, title)
-        : s("circle", { cx: X(i), cy: Y(v), r: 4.5, fill, class: cls }, title));
+      svg.append(s("circle", { cx: X(i), cy: Y(v), r: 4.5, fill, class: cls },
+        s("title", {}, `${time(r.finished_at)}: ${mm(v)} mm`)));
     }
   };
-  series(dev, "#8a96a3", "deviation", "square");
-  series(pts.map((r) => r.drift_max_mm), "#1f4e79", "drift", "circle");
+  series(pts.map((r) => r.drift_max_mm), "#1f4e79", "drift");
   svg.append(s("text", { x: (L + W - R) / 2, y: H - 8, "font-size": 12, "text-anchor": "middle", fill: "#5b6470" },
-    "golden run (oldest \u2192 newest), mm"));
+    "golden run (oldest \u2192 newest); max drift, mm"));
   return h("figure", {}, svg, h("figcaption", { class: "legend" },
     h("span", {}, h("span", { class: "swatch", style: "background:#1f4e79" }), "max drift since the previous run (red: over the limit)"),
-    h("span", {}, h("span", { class: "swatch", style: "background:#8a96a3;border-radius:0" }), "max |deviation| of the golden sample"),
     h("span", {}, "red line: drift limit")));
 }
 
@@ -125,7 +127,7 @@ export function render(main) {
         h("dt", {}, "finished"), h("dd", {}, time(run.finished_at)),
         h("dt", {}, "fit RMS before / after"), h("dd", {}, `${num(run.rms_before_mm, 4)} / ${num(run.rms_after_mm, 4)} mm`),
         h("dt", {}, "drift max / limit"), h("dd", { "data-alarm": String(Boolean(run.drift_alarm)) },
-          `${num(run.drift_max_mm, 4)} / ${num(run.drift_limit_mm, 3)} mm`, run.drift_alarm ? " \u2014 DRIFT ALARM" : "",
+          `${mm(run.drift_max_mm)} / ${mm(run.drift_limit_mm)} mm`, run.drift_alarm ? " \u2014 DRIFT ALARM" : "",
           run.drift_max_mm === null && run.state === "done" ? " (first run: no baseline yet)" : ""),
         h("dt", {}, "proposed"), h("dd", {}, run.proposed ? run.proposed.name : run.calibration_error || "-")),
     ];
@@ -200,7 +202,7 @@ export function render(main) {
           view.addEventListener("click", () => watch(r.golden_cycle_id));
           return h("tr", { "data-status": r.drift_alarm ? "out" : "ok" },
             h("td", { class: "text" }, time(r.finished_at || r.started_at)), h("td", { class: "text" }, r.state),
-            h("td", {}, num(r.drift_max_mm, 4)), h("td", {}, num(r.drift_limit_mm, 3)),
+            h("td", {}, mm(r.drift_max_mm)), h("td", {}, mm(r.drift_limit_mm)),
             h("td", { class: "text" }, r.drift_alarm ? "ALARM" : ""), h("td", {}, num(maxAbs(r.deviations_mm), 4)),
             h("td", {}, num(r.rms_before_mm, 4)), h("td", {}, num(r.rms_after_mm, 4)),
             h("td", { class: "text" }, r.activated ? "yes" : ""), h("td", { class: "text" }, view));

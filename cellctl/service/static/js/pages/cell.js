@@ -87,7 +87,7 @@ export function render(main) {
   const triggerPanel = h("div", { id: "trigger-panel" }, h("h2", {}, "Trigger cycle"), form);
   const triggerDenied = h("p", { class: "note", id: "trigger-denied" });
 
-  const lastResult = h("div", { id: "last-result", "aria-live": "polite" });
+  const lastResult = h("div", { id: "last-result" });
 
   fill(main,
     h("h1", { class: "sr-only" }, "Cell"),
@@ -157,8 +157,15 @@ export function render(main) {
       return;
     }
     fill(lastResult, resultView(record, { title: "Last result" }));
+    if (record.cycle_id !== announced) {
+      // one short sentence for screen readers, not the whole table
+      announced = record.cycle_id;
+      const banner = lastResult.querySelector('[data-testid="verdict"]');
+      announce(`Result for part ${record.part_id}: ${banner ? banner.textContent : record.state}`);
+    }
   }
 
+  let announced = state.lastResult ? state.lastResult.cycle_id : null; // no news on page load
   update();
   drawAlarms();
   drawDetails();

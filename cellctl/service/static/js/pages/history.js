@@ -92,17 +92,17 @@ export function render(main, { route, args }) {
     } else {
       fill(table, h("table", { "aria-label": "Cycles, newest first" },
         h("thead", {}, h("tr", {},
-          ["time", "part", "cycle", "state", "decision", "fault", "failed"].map((t) => h("th", { scope: "col", class: "text" }, t)))),
+          ["time", "part", "decision", "state", "failed", "fault", "cycle"].map((t) => h("th", { scope: "col", class: "text" }, t)))),
         h("tbody", {}, rows.map((r) => {
           const failed = r.failed || failedCharacteristics(r.features).map((t) => t.split(" ")[0]);
           return h("tr", { "data-cycle": r.cycle_id, "data-decision": r.decision || "", "data-state": r.state },
             h("td", { class: "text" }, h("a", { href: `#/result/${encodeURIComponent(r.cycle_id)}` }, time(r.finished_at || r.started_at))),
             h("td", { class: "text" }, r.part_id),
-            h("td", { class: "text mono", title: r.cycle_id }, r.cycle_id.slice(0, 8)),
-            h("td", { class: "text state" }, r.state),
             h("td", { class: "text decision" }, verdictOf(r) === "accept" || verdictOf(r) === "reject" ? r.decision : "-"),
+            h("td", { class: "text state" }, r.state),
+            h("td", { class: "text" }, failed.join(", ")),
             h("td", { class: "text" }, r.fault_code ? `${r.fault_code} ${r.fault_text || ""}` : ""),
-            h("td", { class: "text" }, failed.join(", ")));
+            h("td", { class: "text mono", title: r.cycle_id }, r.cycle_id.slice(0, 8)));
         }))));
     }
     const first = rows.length ? offset + 1 : 0;

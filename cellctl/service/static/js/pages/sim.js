@@ -84,10 +84,10 @@ export function render(main) {
       fill(truthBox, h("p", {}, `seed ${t.part_seed ?? "-"}, item ${t.item}`),
         h("div", { class: "table-wrap" }, h("table", { "aria-label": "Simulator truth" },
           h("thead", {}, h("tr", {}, h("th", { class: "text", scope: "col" }, "feature"),
-            h("th", { scope: "col" }, "true x / y / z (part frame)"), AXES.map((a) => h("th", { scope: "col" }, `expected d${a}`)))),
+            AXES.map((a) => h("th", { scope: "col" }, `expected d${a}`)), h("th", { scope: "col" }, "true x / y / z (part frame)"))),
           h("tbody", {}, t.features.map((f) => h("tr", { "data-feature": f.id },
-            h("th", { scope: "row", class: "text" }, f.id), h("td", {}, f.true_mm.map((v) => num(v, 3)).join(" / ")),
-            f.deviation_mm.map((v) => h("td", {}, num(v, 3, true)))))))));
+            h("th", { scope: "row", class: "text" }, f.id), f.deviation_mm.map((v) => h("td", {}, num(v, 3, true))),
+            h("td", {}, f.true_mm.map((v) => num(v, 3)).join(" / "))))))));
     } catch (err) {
       fill(truthBox, message(err.message, "error"));
     }

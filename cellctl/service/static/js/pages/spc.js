@@ -30,8 +30,16 @@ function chart(d) {
     svg.append(s("line", { x1: L, x2: W - R, y1: Y(v), y2: Y(v), stroke: "#e3e7eb" }),
       s("text", { x: L - 6, y: Y(v) + 4, "font-size": 11, "text-anchor": "end", fill: "#5b6470" }, num(v, 3)));
   }
+  let offScale = 0;
   const hline = (v, label, colour, dash, cls) => {
-    if (!Number.isFinite(v) || v < lo || v > hi) return;
+    if (!Number.isFinite(v)) return;
+    if (v < lo || v > hi) {
+      // a limit outside the data's scale: named at the edge it lies beyond
+      svg.append(s("text", { x: W - R - 4, y: v > hi ? T + 12 + 13 * offScale : H - B - 4 - 13 * offScale, "font-size": 11,
+        fill: colour, "text-anchor": "end", class: `${cls} off-scale` }, `${label} ${num(v, 3)} ${v > hi ? "\u2191" : "\u2193"}`));
+      offScale += 1;
+      return;
+    }
     svg.append(s("line", { x1: L, x2: W - R, y1: Y(v), y2: Y(v), stroke: colour, "stroke-width": 1.5, "stroke-dasharray": dash || null, class: cls }),
       s("text", { x: W - R + 4, y: Y(v) + 4, "font-size": 11, fill: colour }, `${label} ${num(v, 3)}`));
   };
