@@ -5,12 +5,13 @@ from __future__ import annotations
 import asyncio
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, HTTPException, Path, status
+from fastapi import APIRouter, Header, HTTPException, Path, Response, status
 from pydantic import BaseModel, ConfigDict, Field
 
 from cellctl.service.auth import Operator, Plc, Principal, Reader
 from cellctl.service.controller import NotReady
 from cellctl.service.routers.deps import Controller, Store
+from cellctl.service.routers.render import JSON_OBJECT_200, json_in_thread
 
 router = APIRouter(tags=["cycles"])
 
@@ -69,15 +70,32 @@ async def trigger_cycle(
     return CycleAccepted(cycle_id=cycle_id)
 
 
-@router.get("/cycles/{cycle_id}", responses={404: {"description": "unknown cycle"}})
-async def get_cycle(cycle_id: CycleId, _: Reader, store: Store) -> dict[str, Any]:
+@router.get(
+    "/cycles/{cycle_id}",
+    response_model=None,
+    responses={**JSON_OBJECT_200, 404: {"description": "unknown cycle"}},
+)
+async def get_cycle(cycle_id: CycleId, _: Reader, store: Store) -> Response:
     """The cycle record: cycle_id, part_id, state, decision, fault_code, fault_text,
     started_at, finished_at, features (as ``cellctl evaluate --json``)."""
-    record = await asyncio.to_thread(store.get, cycle_id)
-    if record is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"unknown cycle {cycle_id!r}")
-    result: dict[str, Any] = record.to_json()
-    return result
+
+    def produce() -> dict[str, Any]:
+        record = store.get(cycle_id)
+        if record is None:
+            raise _Unknown
+        result: dict[str, Any] = record.to_json()
+        return result
+
+    try:
+        return await json_in_thread(produce)
+    except _Unknown:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, detail=f"unknown cycle {cycle_id!r}"
+        ) from None
+
+
+class _Unknown(Exception):
+    """No cycle with that id (raised in the worker thread, answered 404 in the loop)."""
 
 
 @router.post(

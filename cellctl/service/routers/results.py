@@ -11,13 +11,14 @@ from collections.abc import AsyncIterator, Iterable
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import PlainTextResponse, StreamingResponse
 
 from cellctl.persistence.errors import PersistenceError
 from cellctl.persistence.store import CycleRecord, ResultStore, cycle_csv, iso_utc, utc_now
 from cellctl.service.auth import Reader
 from cellctl.service.routers.deps import IsoDateTime, Store
+from cellctl.service.routers.render import JSON_OBJECT_200, json_in_thread
 
 router = APIRouter(tags=["results"])
 
@@ -79,7 +80,11 @@ def summary_of(record: CycleRecord) -> dict[str, Any]:
     return item
 
 
-@router.get("/results", responses={422: {"description": "bad filter or paging value"}})
+@router.get(
+    "/results",
+    response_model=None,
+    responses={**JSON_OBJECT_200, 422: {"description": "bad filter or paging value"}},
+)
 async def list_results(
     _: Reader,
     store: Store,
@@ -91,14 +96,14 @@ async def list_results(
     decision: Decision = None,
     state: State = None,
     summary: bool = False,
-) -> dict[str, Any]:
+) -> Response:
     """``{"results": [cycle objects as GET /cycles/{id}], "count": n, "total": N}``, newest
     first, every cycle accepted by ``POST /cycles`` (done, fault, aborted, running). ``total``:
     the cycles matching the filters, ignoring limit and offset. ``summary``: each result
     without features, provenance and timings, with ``failed`` (feature ids not ``ok``)."""
-    try:
-        records, total = await asyncio.to_thread(
-            store.page_results,
+
+    def page() -> dict[str, Any]:
+        records, total = store.page_results(
             part_id=part_id,
             since=_utc(since),
             until=_utc(until),
@@ -107,10 +112,13 @@ async def list_results(
             limit=limit,
             offset=offset,
         )
+        items = [summary_of(r) if summary else r.to_json() for r in records]
+        return {"results": items, "count": len(items), "total": total}
+
+    try:
+        return await json_in_thread(page)
     except PersistenceError as exc:  # a filter the query types let through
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from None
-    items = [summary_of(r) if summary else r.to_json() for r in records]
-    return {"results": items, "count": len(items), "total": total}
 
 
 def _cell(value: Any) -> str:
