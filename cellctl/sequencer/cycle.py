@@ -47,6 +47,7 @@ from cellctl.sequencer.faults import (
     fault_from_exception,
 )
 from cellctl.sequencer.state import CellState, check_transition
+from drivers.alarms import alarm_exception
 from drivers.base import Gantry, GantryPosition, LaserHead, Scara
 from drivers.errors import (
     CommandTimeout,
@@ -55,6 +56,7 @@ from drivers.errors import (
     HeartbeatLost,
     InterlockOpen,
     NotConnectedError,
+    ProtocolError,
 )
 
 if TYPE_CHECKING:
@@ -441,6 +443,25 @@ class Sequencer:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
 
+    async def watch_idle(self) -> None:
+        """In ready only: read the devices' statuses once, with the checks a cycle starts
+        with. A latched alarm, an open interlock or a device that lost its reference moves the
+        cell to fault (or estop) with its specific code at once, so that /status does not say
+        ready for a cell that cannot run a cycle. Communication trouble (a timeout, a link
+        down, a garbled reply) is left to the links view and to the next cycle: one slow
+        reply on a loaded machine must not fault an idle cell."""
+        if self._busy.locked() or self._state is not CellState.READY:
+            return
+        async with self._busy:
+            if self._state is not CellState.READY:
+                return
+            try:
+                await self._check_interlocks()
+            except DeviceCallError as exc:
+                if isinstance(exc.error, (NotConnectedError, CommandTimeout, ProtocolError)):
+                    return
+                await self._fail(exc)
+
     async def reset(self) -> None:
         """Leave fault/estop once the cause is cleared: reconnect, reset the drivers' alarms,
         re-check every status, re-home what lost its reference; -> ready. In ready: nothing
@@ -703,13 +724,17 @@ class Sequencer:
         t = self.status_timeout_s
         g = await _call("gantry", self.gantry.status(timeout_s=t))
         self._check_safety(g.estop, g.door_closed)
-        if g.fault or g.alarm_code:
-            raise DeviceCallError("gantry", DeviceFault(f"alarm {g.alarm_code}", code=g.alarm_code))
+        if g.alarm_code:  # the alarm's own exception: fault 3 for a drive alarm, 6 watchdog ...
+            raise DeviceCallError("gantry", alarm_exception("gantry", g.alarm_code))
+        if g.fault:
+            raise DeviceCallError("gantry", DeviceFault("fault without an alarm code"))
         if not g.homed:
             raise DeviceCallError("gantry", DeviceFault("axes not homed"))
         s = await _call("scara", self.scara.status(timeout_s=t))
-        if s.fault or s.alarm_code:
-            raise DeviceCallError("scara", DeviceFault(f"alarm {s.alarm_code}", code=s.alarm_code))
+        if s.alarm_code:
+            raise DeviceCallError("scara", alarm_exception("scara", s.alarm_code))
+        if s.fault:
+            raise DeviceCallError("scara", DeviceFault("fault without an alarm code"))
         if not s.homed:
             raise DeviceCallError("scara", DeviceFault("axes not homed"))
         head = await _call("laser", self.laser.status(timeout_s=t))

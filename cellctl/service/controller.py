@@ -44,6 +44,9 @@ ABSENT = "absent"
 FAULT_TEXT_MAX = 200  # keeps /status well under 600 bytes with 36-char ids
 ID_MAX = 64
 RESTART_DELAY_S = 1.0
+#: While no command runs, the devices' statuses are checked this often (a latched alarm or an
+#: open door takes the cell out of ready without waiting for the next trigger).
+IDLE_CHECK_PERIOD_S = 0.5
 #: Keys of sequencer events that could carry a decision before its commit: never forwarded.
 _WITHHELD = frozenset({"decision", "evaluation", "result", "features", "outcome"})
 
@@ -368,7 +371,11 @@ class CellController:
                 self._starting = False
                 self._publish_status(force=True)
         while True:
-            command = await self._commands.get()
+            try:
+                command = await asyncio.wait_for(self._commands.get(), IDLE_CHECK_PERIOD_S)
+            except TimeoutError:
+                await self._watch_idle()
+                continue
             if command.kind == "reset":
                 await self._do_reset()
             elif command.kind == "job":
@@ -376,6 +383,19 @@ class CellController:
             else:
                 await self._do_cycle(command)
             self._publish_status()
+
+    async def _watch_idle(self) -> None:
+        """Between commands: let the sequencer look for a latched alarm or an open interlock
+        (it faults the cell with the specific code). On this task, so it never overlaps a
+        cycle or a reset."""
+        watch = getattr(self.sequencer, "watch_idle", None)
+        if watch is None or self._current is not None or self._resetting:
+            return
+        try:
+            await watch()
+        except Exception as exc:  # a display path: the next cycle checks everything again
+            log.warning("idle device check failed", error=str(exc))
+        self._publish_status()
 
     async def _do_reset(self) -> None:
         try:
