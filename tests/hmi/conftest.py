@@ -31,8 +31,11 @@ def chromium_path() -> str:
     return path
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser(chromium_path: str) -> Iterator[Any]:
+    # Module scope, not session: Playwright's sync API runs an event loop in the main thread
+    # while it is open, and every pytest-asyncio test after it would fail with "Runner.run()
+    # cannot be called from a running event loop". Closed at the end of each HMI module.
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
