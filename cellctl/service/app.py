@@ -12,8 +12,6 @@ import asyncio
 import contextlib
 import multiprocessing
 import os
-import threading
-import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -39,6 +37,8 @@ from cellctl.service.auth import TokenTable, install_openapi_errors
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
 from cellctl.service.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
+from cellctl.service.orphans import exit_with_service
+from cellctl.service.read_pool import ReadPool
 from cellctl.service.routers import alarms as alarm_routes
 from cellctl.service.routers import calibration as calibration_routes
 from cellctl.service.routers import cell, cycles, events, health, results, session, spc, status
@@ -131,31 +131,6 @@ def _make_executor(workers: int, threads: int = 1) -> Executor:
         initializer=exit_with_service,
         initargs=(os.getpid(),),
     )
-
-
-ORPHAN_CHECK_PERIOD_S = 0.5
-
-
-def exit_with_service(service_pid: int) -> None:
-    """Initializer of an evaluation worker: exit when the service process is gone.
-
-    A worker is a child of the forkserver, not of the service, and it holds both ends of its
-    call queue, so a SIGKILLed service (or a crash) would leave it, the forkserver and the
-    resource tracker running forever (seen in the soak; systemd's control-group kill hides it,
-    a bare kill does not). A daemon thread polls the service's pid and ends the worker.
-    """
-
-    def watch() -> None:
-        while True:
-            time.sleep(ORPHAN_CHECK_PERIOD_S)
-            try:
-                os.kill(service_pid, 0)
-            except ProcessLookupError:
-                os._exit(0)
-            except PermissionError:  # pid reused by another user's process: ours is gone
-                os._exit(0)
-
-    threading.Thread(target=watch, name="exit-with-service", daemon=True).start()
 
 
 SECURITY_HEADERS = {
@@ -363,6 +338,9 @@ def create_app(
         app.state.controller = controller
         app.state.runtime_config.apply(sequencer)  # settings.uncertain_policy
         app.state.store = store
+        reads = ReadPool(store, settings.db_url, settings.effective_read_workers)
+        await reads.warm_up()
+        app.state.reads = reads
         app.state.hub = hub
         app.state.hardware = hw
         tasks = [
@@ -398,6 +376,7 @@ def create_app(
                 with contextlib.suppress(Exception):
                     await dev.close()
             executor.shutdown(wait=False, cancel_futures=True)
+            reads.close()
             await asyncio.to_thread(engine.dispose)
             log.info("service stopped")
 

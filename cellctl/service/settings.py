@@ -169,6 +169,15 @@ class CellSettings(BaseSettings):
     calibration: str | None = None
     uncertain_policy: Literal["reject", "accept"] | None = None
     evaluation_workers: int = Field(default=1, ge=0, le=8)
+    read_workers: int | None = Field(default=None, ge=0, le=4)
+
+    @property
+    def effective_read_workers(self) -> int:
+        """``read_workers``, or when unset 1 with evaluation workers (processes) and 0 (a
+        thread) with ``evaluation_workers = 0``."""
+        if self.read_workers is not None:
+            return self.read_workers
+        return 1 if self.evaluation_workers > 0 else 0
     measurement: Literal["point", "sweep"] = "point"
     max_body_bytes: int = Field(default=16384, ge=256)
     log_level: Literal["debug", "info", "warning", "error"] = "info"

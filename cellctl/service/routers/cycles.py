@@ -10,8 +10,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cellctl.service.auth import Operator, Plc, Principal, Reader
 from cellctl.service.controller import NotReady
-from cellctl.service.routers.deps import Controller, Store
-from cellctl.service.routers.render import JSON_OBJECT_200, json_in_thread
+from cellctl.service.read_pool import cycle_json
+from cellctl.service.routers.deps import Controller, Reads, Store
+from cellctl.service.routers.render import JSON_OBJECT_200
 
 router = APIRouter(tags=["cycles"])
 
@@ -75,27 +76,13 @@ async def trigger_cycle(
     response_model=None,
     responses={**JSON_OBJECT_200, 404: {"description": "unknown cycle"}},
 )
-async def get_cycle(cycle_id: CycleId, _: Reader, store: Store) -> Response:
+async def get_cycle(cycle_id: CycleId, _: Reader, reads: Reads) -> Response:
     """The cycle record: cycle_id, part_id, state, decision, fault_code, fault_text,
     started_at, finished_at, features (as ``cellctl evaluate --json``)."""
-
-    def produce() -> dict[str, Any]:
-        record = store.get(cycle_id)
-        if record is None:
-            raise _Unknown
-        result: dict[str, Any] = record.to_json()
-        return result
-
-    try:
-        return await json_in_thread(produce)
-    except _Unknown:
-        raise HTTPException(
-            status.HTTP_404_NOT_FOUND, detail=f"unknown cycle {cycle_id!r}"
-        ) from None
-
-
-class _Unknown(Exception):
-    """No cycle with that id (raised in the worker thread, answered 404 in the loop)."""
+    body = await reads.run(cycle_json, cycle_id)
+    if body is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"unknown cycle {cycle_id!r}")
+    return Response(body, media_type="application/json")
 
 
 @router.post(

@@ -17,6 +17,7 @@ from cellctl.persistence.store import ResultStore
 from cellctl.service.alarms import AlarmBook
 from cellctl.service.controller import CellController
 from cellctl.service.events import EventHub
+from cellctl.service.read_pool import ReadPool
 
 
 def _controller(request: Request) -> CellController:
@@ -27,6 +28,11 @@ def _controller(request: Request) -> CellController:
 def _store(request: Request) -> ResultStore:
     store: ResultStore = request.app.state.store
     return store
+
+
+def _reads(request: Request) -> ReadPool:
+    reads: ReadPool = request.app.state.reads
+    return reads
 
 
 def _hub(request: Request) -> EventHub:
@@ -42,6 +48,7 @@ def _alarms(request: Request) -> AlarmBook:
 Controller = Annotated[CellController, Depends(_controller)]
 Store = Annotated[ResultStore, Depends(_store)]
 Hub = Annotated[EventHub, Depends(_hub)]
+Reads = Annotated[ReadPool, Depends(_reads)]
 Alarms = Annotated[AlarmBook, Depends(_alarms)]
 
 _ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}")

@@ -17,8 +17,9 @@ from fastapi.responses import PlainTextResponse, StreamingResponse
 from cellctl.persistence.errors import PersistenceError
 from cellctl.persistence.store import CycleRecord, ResultStore, cycle_csv, iso_utc, utc_now
 from cellctl.service.auth import Reader
-from cellctl.service.routers.deps import IsoDateTime, Store
-from cellctl.service.routers.render import JSON_OBJECT_200, json_in_thread
+from cellctl.service.read_pool import page_json
+from cellctl.service.routers.deps import IsoDateTime, Reads, Store
+from cellctl.service.routers.render import JSON_OBJECT_200
 
 router = APIRouter(tags=["results"])
 
@@ -42,7 +43,6 @@ HISTORY_COLUMNS: tuple[str, ...] = (
 #: Cycles read from the database per chunk of the CSV export (bounded memory).
 EXPORT_CHUNK = 200
 #: Keys a summary result leaves out (it gains ``failed`` instead).
-SUMMARY_DROPS = ("features", "provenance", "timings")
 
 PartId = Annotated[str | None, Query(max_length=64)]
 Since = Annotated[
@@ -72,14 +72,6 @@ def _utc(value: datetime | None) -> datetime | None:
         ) from None
 
 
-def summary_of(record: CycleRecord) -> dict[str, Any]:
-    """The cycle object without features, provenance and timings, with ``failed``: the ids
-    of the features whose status is not ``"ok"`` (program order)."""
-    item = {k: v for k, v in record.to_json().items() if k not in SUMMARY_DROPS}
-    item["failed"] = [str(f.get("id")) for f in record.features if f.get("status") != "ok"]
-    return item
-
-
 @router.get(
     "/results",
     response_model=None,
@@ -87,7 +79,7 @@ def summary_of(record: CycleRecord) -> dict[str, Any]:
 )
 async def list_results(
     _: Reader,
-    store: Store,
+    reads: Reads,
     part_id: PartId = None,
     since: Since = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
@@ -102,23 +94,21 @@ async def list_results(
     the cycles matching the filters, ignoring limit and offset. ``summary``: each result
     without features, provenance and timings, with ``failed`` (feature ids not ``ok``)."""
 
-    def page() -> dict[str, Any]:
-        records, total = store.page_results(
-            part_id=part_id,
-            since=_utc(since),
-            until=_utc(until),
-            decision=decision,
-            state=state,
-            limit=limit,
-            offset=offset,
-        )
-        items = [summary_of(r) if summary else r.to_json() for r in records]
-        return {"results": items, "count": len(items), "total": total}
-
+    filters = {
+        "part_id": part_id,
+        "since": _utc(since),
+        "until": _utc(until),
+        "decision": decision,
+        "state": state,
+        "limit": limit,
+        "offset": offset,
+    }
     try:
-        return await json_in_thread(page)
+        body = await reads.run(page_json, filters, summary)
     except PersistenceError as exc:  # a filter the query types let through
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from None
+    assert body is not None
+    return Response(body, media_type="application/json")
 
 
 def _cell(value: Any) -> str:
