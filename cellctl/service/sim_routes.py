@@ -33,7 +33,7 @@ router = APIRouter(prefix="/sim", tags=["simulation"])
 Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
-def _sim(request: Request) -> SimHardware:
+async def _sim(request: Request) -> SimHardware:
     sim = request.app.state.hardware.sim
     if sim is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no simulated hardware attached")
@@ -41,7 +41,7 @@ def _sim(request: Request) -> SimHardware:
     return hw
 
 
-def _program(request: Request) -> PartProgram:
+async def _program(request: Request) -> PartProgram:
     program: PartProgram = request.app.state.controller.sequencer.program
     return program
 

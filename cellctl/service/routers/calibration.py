@@ -117,13 +117,15 @@ def calibration_of(record: GoldenRecord) -> Calibration:
     return parse_calibration(text, f"golden run {record.golden_cycle_id}")
 
 
-def _runs(request: Request) -> GoldenRuns:
+# async: a plain ``def`` dependency would be run in the thread pool on every request.
+async def _runs(request: Request) -> GoldenRuns:
     runs: GoldenRuns = request.app.state.golden_runs
     return runs
 
 
-def _golden_store(request: Request) -> GoldenStore:
-    store = _runs(request).store
+async def _golden_store(request: Request) -> GoldenStore:
+    runs: GoldenRuns = request.app.state.golden_runs
+    store = runs.store
     if store is None:  # the lifespan has not run (or failed)
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail="service not started")
     return store

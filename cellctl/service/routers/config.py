@@ -26,7 +26,7 @@ from cellctl.service.runtime_config import MAX_DRIFT_LIMIT_MM, RuntimeConfig, Un
 router = APIRouter(tags=["config"])
 
 
-def _runtime(request: Request) -> RuntimeConfig:
+async def _runtime(request: Request) -> RuntimeConfig:
     state = request.app.state
     runtime: RuntimeConfig | None = getattr(state, "runtime_config", None)
     if runtime is None:

@@ -20,27 +20,29 @@ from cellctl.service.events import EventHub
 from cellctl.service.read_pool import ReadPool
 
 
-def _controller(request: Request) -> CellController:
+# The accessors are ``async def``: FastAPI runs a plain ``def`` dependency in its thread pool,
+# a thread hop per request that the PLC's /status poll does not need.
+async def _controller(request: Request) -> CellController:
     controller: CellController = request.app.state.controller
     return controller
 
 
-def _store(request: Request) -> ResultStore:
+async def _store(request: Request) -> ResultStore:
     store: ResultStore = request.app.state.store
     return store
 
 
-def _reads(request: Request) -> ReadPool:
+async def _reads(request: Request) -> ReadPool:
     reads: ReadPool = request.app.state.reads
     return reads
 
 
-def _hub(request: Request) -> EventHub:
+async def _hub(request: Request) -> EventHub:
     hub: EventHub = request.app.state.hub
     return hub
 
 
-def _alarms(request: Request) -> AlarmBook:
+async def _alarms(request: Request) -> AlarmBook:
     alarms: AlarmBook = request.app.state.alarms
     return alarms
 
