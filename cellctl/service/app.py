@@ -376,7 +376,7 @@ def create_app(
                 with contextlib.suppress(Exception):
                     await dev.close()
             executor.shutdown(wait=False, cancel_futures=True)
-            reads.close()
+            await asyncio.to_thread(reads.close)  # before the engine: see ReadPool.close
             await asyncio.to_thread(engine.dispose)
             log.info("service stopped")
 

@@ -112,8 +112,11 @@ class ReadPool:
             return await asyncio.to_thread(fn, self.store, *args)
 
     def close(self) -> None:
+        """Stop the worker and wait for it: its database connection must be gone before the
+        service closes its own, so that SQLite's last close checkpoints the WAL into the
+        database file (a worker still holding a connection would leave the data in -wal)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
 

@@ -178,6 +178,7 @@ class CellSettings(BaseSettings):
         if self.read_workers is not None:
             return self.read_workers
         return 1 if self.evaluation_workers > 0 else 0
+
     measurement: Literal["point", "sweep"] = "point"
     max_body_bytes: int = Field(default=16384, ge=256)
     log_level: Literal["debug", "info", "warning", "error"] = "info"

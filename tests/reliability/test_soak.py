@@ -9,7 +9,6 @@ on their own (not through the soak's numbers alone). A soak that injected nothin
 from __future__ import annotations
 
 import json
-import shutil
 import sqlite3
 import subprocess
 import sys
@@ -130,7 +129,9 @@ def test_checker_catches_a_tampered_database(ci_soak: SoakRun, tmp_path: Path) -
     assert truth_out and len(accepted) >= 2
     flipped, deleted, stripped = truth_out[0], accepted[0], accepted[1]
     copy = tmp_path / "tampered.sqlite"
-    shutil.copy(ci_soak.db, copy)
+    # SQLite's backup API, not a file copy: a WAL database's pages may sit in its -wal file
+    with sqlite3.connect(ci_soak.db) as src, sqlite3.connect(copy) as dst:
+        src.backup(dst)
     with sqlite3.connect(copy) as conn:
         conn.execute("UPDATE cycles SET decision = 'accept' WHERE cycle_id = ?", (flipped,))
         conn.execute("DELETE FROM cycles WHERE cycle_id = ?", (deleted,))
