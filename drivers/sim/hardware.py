@@ -487,9 +487,25 @@ class SimHardware:
                 },
             },
             "scara": {"host": self.scara.host, "port": self.scara.port, "unit": SCARA_DEVICE_ID},
-            "laser": {"port": self.laser.port_path, "baud": LASER_BAUD},
+            # the stable link (like /dev/serial/by-id/...) when there is one: it survives a
+            # replugged head, the pty's own /dev/pts/N does not
+            "laser": {
+                "port": str(self.laser.link_path) if self.laser.link_path else self.laser.port_path,
+                "baud": LASER_BAUD,
+            },
             "camera": "in-process",
         }
+
+    def unplug_laser(self) -> None:
+        """Pull the laser head's USB-serial adapter: the pty closes under the driver (it sees a
+        dropped port, not a silent head) and the device node disappears."""
+        self.laser.stop()
+
+    def replug_laser(self) -> None:
+        """Plug the adapter back in: a freshly powered-up head on a new pty. A driver finds it
+        again only through ``laser_link_path`` (the stable symlink), as through
+        /dev/serial/by-id on a real cell."""
+        self.laser.start()
 
     def real_drivers(self, *, timing: ModbusTiming | None = None) -> RealDrivers:
         """The REAL drivers (not yet connected) at this hardware's endpoints: the gantry with
