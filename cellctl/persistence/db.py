@@ -190,3 +190,31 @@ def with_retries(fn: Callable[[], T], *, what: str, attempts: int, delay_s: floa
     raise PersistenceError(
         f"{what} failed after {attempts} attempts (database locked or unreachable): {last}"
     ) from last
+
+
+class RetryingStore:
+    """Base of the stores (:class:`~cellctl.persistence.store.ResultStore`,
+    :class:`~cellctl.persistence.golden_store.GoldenStore`): one transaction per call, retried
+    a bounded number of times on a locked database or a lost connection (``attempts``, delays
+    doubling from ``retry_delay_s``), then :class:`PersistenceError`."""
+
+    def __init__(self, engine: Engine, *, attempts: int = 5, retry_delay_s: float = 0.05) -> None:
+        if attempts < 1:
+            raise ValueError(f"attempts must be >= 1, got {attempts}")
+        self.engine = engine
+        self.attempts = attempts
+        self.retry_delay_s = retry_delay_s
+
+    def _write(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
+        def attempt() -> T:
+            with self.engine.begin() as conn:  # commits (durably) on leaving the block
+                return fn(conn)
+
+        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
+
+    def _read(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
+        def attempt() -> T:
+            with self.engine.connect().execution_options(**{BEGIN_OPTION: "DEFERRED"}) as conn:
+                return fn(conn)
+
+        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)

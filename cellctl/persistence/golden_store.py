@@ -18,20 +18,19 @@ own units (mm, direction cosines, scale factors).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 import sqlalchemy as sa
-from sqlalchemy.engine import Engine, RowMapping
+from sqlalchemy.engine import RowMapping
 
-from cellctl.persistence.db import BEGIN_OPTION, with_retries
+from cellctl.persistence.db import RetryingStore
 from cellctl.persistence.errors import CycleNotFoundError, CycleStateError, PersistenceError
 from cellctl.persistence.store import _json_safe, iso_utc, utc_now
 from cellctl.persistence.tables import GOLDEN_OPEN_STATES, UTCDateTime, golden_runs
 
-T = TypeVar("T")
 GoldenEnd = Literal["done", "fault"]
 
 #: Longest list :meth:`GoldenStore.list_runs` returns.
@@ -177,35 +176,12 @@ class GoldenRecord:
         }
 
 
-class GoldenStore:
+class GoldenStore(RetryingStore):
     """Golden runs in ``engine`` (already upgraded: :func:`cellctl.persistence.db.upgrade`).
 
     ``attempts``/``retry_delay_s``: bounded retries of a transaction on a locked database or a
     lost connection (delays double), then :class:`PersistenceError`.
     """
-
-    def __init__(self, engine: Engine, *, attempts: int = 5, retry_delay_s: float = 0.05) -> None:
-        if attempts < 1:
-            raise ValueError(f"attempts must be >= 1, got {attempts}")
-        self.engine = engine
-        self.attempts = attempts
-        self.retry_delay_s = retry_delay_s
-
-    # ------------------------------------------------------------------ plumbing
-
-    def _write(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
-        def attempt() -> T:
-            with self.engine.begin() as conn:  # commits (durably) on leaving the block
-                return fn(conn)
-
-        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
-
-    def _read(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
-        def attempt() -> T:
-            with self.engine.connect().execution_options(**{BEGIN_OPTION: "DEFERRED"}) as conn:
-                return fn(conn)
-
-        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
 
     @staticmethod
     def _select(conn: sa.Connection, run_id: str) -> GoldenRecord | None:

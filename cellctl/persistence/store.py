@@ -15,16 +15,16 @@ import io
 import json
 import math
 import uuid
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal
 
 import sqlalchemy as sa
-from sqlalchemy.engine import Engine, RowMapping
+from sqlalchemy.engine import RowMapping
 
 from cellctl import __version__
-from cellctl.persistence.db import BEGIN_OPTION, with_retries
+from cellctl.persistence.db import RetryingStore
 from cellctl.persistence.errors import CycleNotFoundError, CycleStateError, PersistenceError
 from cellctl.persistence.tables import CYCLE_STATES, DECISIONS, audit_log, cycles
 
@@ -32,7 +32,6 @@ if TYPE_CHECKING:
     from cellctl.calibration.calfile import Calibration
     from cellctl.evaluation.program import PartProgram
 
-T = TypeVar("T")
 FinalState = Literal["done", "fault", "aborted"]
 
 #: Columns of the CSV export and of :func:`cycle_csv` (one row per cycle and feature; a cycle
@@ -243,36 +242,13 @@ def cycle_csv(record: CycleRecord) -> str:
     return records_csv([record])
 
 
-class ResultStore:
+class ResultStore(RetryingStore):
     """Cycles, results and the audit log in ``engine`` (already upgraded: see
     :func:`cellctl.persistence.db.upgrade`).
 
     ``attempts``/``retry_delay_s``: bounded retries of a transaction on a locked database or a
     lost connection (delays double), after which :class:`PersistenceError` is raised.
     """
-
-    def __init__(self, engine: Engine, *, attempts: int = 5, retry_delay_s: float = 0.05) -> None:
-        if attempts < 1:
-            raise ValueError(f"attempts must be >= 1, got {attempts}")
-        self.engine = engine
-        self.attempts = attempts
-        self.retry_delay_s = retry_delay_s
-
-    # ------------------------------------------------------------------ plumbing
-
-    def _write(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
-        def attempt() -> T:
-            with self.engine.begin() as conn:  # commits (durably) on leaving the block
-                return fn(conn)
-
-        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
-
-    def _read(self, what: str, fn: Callable[[sa.Connection], T]) -> T:
-        def attempt() -> T:
-            with self.engine.connect().execution_options(**{BEGIN_OPTION: "DEFERRED"}) as conn:
-                return fn(conn)
-
-        return with_retries(attempt, what=what, attempts=self.attempts, delay_s=self.retry_delay_s)
 
     @staticmethod
     def _select(conn: sa.Connection, cycle_id: str) -> CycleRecord | None:
