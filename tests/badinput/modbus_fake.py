@@ -7,7 +7,6 @@ Real TCP on localhost; the drivers talk to it with pymodbus as to a PLC."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import struct
 from collections import deque
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ from drivers.modbus import (
     HOST_HEARTBEAT_ADDRESS,
     STATUS_COUNT,
 )
+from tests.support.modbus_responder import ModbusTcpResponder
 
 
 def mbap(tid: int, unit: int, pdu: bytes) -> bytes:
@@ -39,7 +39,7 @@ class Scripted:
 
 
 @dataclass
-class FakeController:
+class FakeController(ModbusTcpResponder):
     """``status``: the 24 healthy status registers; ``on_command(word, block)`` may change them
     when the command block is written (None: the command is ignored, a stale echo)."""
 
@@ -57,31 +57,11 @@ class FakeController:
     server: asyncio.Server | None = None
     writers: list[asyncio.StreamWriter] = field(default_factory=list)
 
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
-        return int(self.server.sockets[0].getsockname()[1])
-
-    async def stop(self) -> None:
-        for w in self.writers:
-            w.close()
-        if self.server is not None:
-            self.server.close()
-            await self.server.wait_closed()
-
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.writers.append(writer)
-        with contextlib.suppress(asyncio.IncompleteReadError, ConnectionError):
-            while True:
-                tid, _, length, unit = struct.unpack(">HHHB", await reader.readexactly(7))
-                pdu = await reader.readexactly(length - 1)
-                writer.write(self._answer(tid, unit, pdu))
-                await writer.drain()
-
     def _tick(self) -> None:
         if self.heartbeat_runs:
             self.status[2] = (self.status[2] + 1) & 0xFFFF
 
-    def _answer(self, tid: int, unit: int, pdu: bytes) -> bytes:
+    def answer(self, tid: int, unit: int, pdu: bytes) -> bytes:
         fc = pdu[0]
         if fc == 3:
             address, count = struct.unpack(">HH", pdu[1:5])

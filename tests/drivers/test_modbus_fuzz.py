@@ -11,7 +11,6 @@ the registers on the wire decode to it.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import struct
 import time
 from collections.abc import Callable, Sequence
@@ -50,6 +49,7 @@ from drivers.scara import (
     decode_scara_status,
     encode_scara_status,
 )
+from tests.support.modbus_responder import ModbusTcpResponder
 
 word = st.integers(0, 0xFFFF)
 # Both X positions within +-2^30 - 1 so that their skew (x2 - x1) still fits a DINT.
@@ -215,7 +215,7 @@ def mbap(tid: int, unit: int, pdu: bytes) -> bytes:
     return struct.pack(">HHHB", tid, 0, len(pdu) + 1, unit) + pdu
 
 
-class FakePlc:
+class FakePlc(ModbusTcpResponder):
     """A hand-written Modbus TCP responder: correct for the link's own traffic (identity,
     heartbeats), and answering status reads as scripted, however malformed."""
 
@@ -225,26 +225,6 @@ class FakePlc:
         self.reply: Reply | None = None
         self.server: asyncio.Server | None = None
         self.writers: list[asyncio.StreamWriter] = []
-
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self.handle, "127.0.0.1", 0)
-        return int(self.server.sockets[0].getsockname()[1])
-
-    async def stop(self) -> None:
-        for w in self.writers:
-            w.close()
-        if self.server is not None:
-            self.server.close()
-            await self.server.wait_closed()
-
-    async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.writers.append(writer)
-        with contextlib.suppress(asyncio.IncompleteReadError, ConnectionError):
-            while True:
-                tid, _, length, unit = struct.unpack(">HHHB", await reader.readexactly(7))
-                pdu = await reader.readexactly(length - 1)
-                writer.write(self.answer(tid, unit, pdu))
-                await writer.drain()
 
     def answer(self, tid: int, unit: int, pdu: bytes) -> bytes:
         fc = pdu[0]
