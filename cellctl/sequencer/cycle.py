@@ -445,11 +445,13 @@ class Sequencer:
 
     async def watch_idle(self) -> None:
         """In ready only: read the devices' statuses once, with the checks a cycle starts
-        with. A latched alarm, an open interlock or a device that lost its reference moves the
-        cell to fault (or estop) with its specific code at once, so that /status does not say
-        ready for a cell that cannot run a cycle. Communication trouble (a timeout, a link
-        down, a garbled reply) is left to the links view and to the next cycle: one slow
-        reply on a loaded machine must not fault an idle cell."""
+        with. A latched alarm, an e-stop or a device that lost its reference moves the cell to
+        fault (or estop) with its specific code at once, so that /status does not say ready
+        for a cell that cannot run a cycle without a reset. Two things do not fault an idle
+        cell: the door opened between parts (closing it again is all it takes; a cycle
+        triggered while it is open faults at its own interlock check, code 5), and
+        communication trouble (a timeout, a link down, a garbled reply: left to the links view
+        and to the next cycle, since one slow reply on a loaded machine must not fault it)."""
         if self._busy.locked() or self._state is not CellState.READY:
             return
         async with self._busy:
@@ -459,6 +461,10 @@ class Sequencer:
                 await self._check_interlocks()
             except DeviceCallError as exc:
                 if isinstance(exc.error, (NotConnectedError, CommandTimeout, ProtocolError)):
+                    return
+                if isinstance(exc.error, InterlockOpen) and not isinstance(
+                    exc.error, EmergencyStop
+                ):
                     return
                 await self._fail(exc)
 

@@ -160,8 +160,11 @@ def test_injected_fault_shows_text_and_clears_with_reset(
     expect(page.locator("#sim-faults-active")).to_contain_text("door_open")
     h.shot("sim")
     h.go("live")
-    # The idle device watch sees the open door within IDLE_CHECK_PERIOD_S: the cell leaves
-    # ready with fault 5 before any trigger, and the HMI shows it live.
+    # An open door does not fault the idle cell; a cycle triggered from the HMI with the door
+    # open faults at its interlock check (code 5), and the HMI shows it live.
+    expect(page.locator("#trigger-button")).to_be_enabled()
+    page.fill("#trigger-part", "FAULT-1")
+    page.click("#trigger-button")
     status = wait_status(rest, lambda s: s["state"] == "fault")
     assert status["fault_code"] == 5, status
     expect(page.locator("#fault-box")).to_be_visible()
@@ -169,6 +172,7 @@ def test_injected_fault_shows_text_and_clears_with_reset(
     expect(page.locator("#fault-code")).to_contain_text(str(status["fault_code"]))
     expect(page.locator("#cell-state")).to_have_text("fault")
     expect(page.locator("#trigger-button")).to_be_disabled()
+    expect(page.locator(VERDICT)).to_have_attribute("data-verdict", "fault")
     h.shot("live-fault")
 
     h.go("sim")
