@@ -51,3 +51,11 @@ def nonnegative_float(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
+
+
+def probability(text: str) -> float:
+    """A probability: a number in 0..1."""
+    value = _finite_float(text)
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise argparse.ArgumentTypeError(f"must be a probability 0..1, got {text}")
+    return value

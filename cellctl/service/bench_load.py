@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from cellctl.argtypes import int_at_least, positive_float
+from cellctl.argtypes import int_at_least, nonnegative_float, positive_float
 from cellctl.service.bench_status import (
     _CONTENT_LENGTH,
     _STATUS_LINE,
@@ -362,16 +362,6 @@ def _cmd_bench_load(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _non_negative_ms(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of ms: {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"interval must be >= 0 ms, got {text}")
-    return value
-
-
 def add_bench_load_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``load`` to ``cellctl bench`` (see the module docstring)."""
     p = sub.add_parser(
@@ -398,7 +388,7 @@ def add_bench_load_parser(sub: argparse._SubParsersAction[argparse.ArgumentParse
     )
     p.add_argument(
         "--status-interval-ms",
-        type=_non_negative_ms,
+        type=nonnegative_float,
         default=DEFAULT_STATUS_INTERVAL_S * 1000,
         metavar="MS",
         help="poll period per status connection, 0 = back to back (default 10)",
@@ -412,7 +402,7 @@ def add_bench_load_parser(sub: argparse._SubParsersAction[argparse.ArgumentParse
     )
     p.add_argument(
         "--result-interval-ms",
-        type=_non_negative_ms,
+        type=nonnegative_float,
         default=DEFAULT_RESULT_INTERVAL_S * 1000,
         metavar="MS",
         help="query period per result connection, 0 = back to back (default 100)",

@@ -40,7 +40,7 @@ from typing import IO, Any
 import httpx
 import numpy as np
 
-from cellctl.argtypes import int_at_least, positive_float
+from cellctl.argtypes import int_at_least, positive_float, probability
 from cellctl.errors import CellctlError
 
 PLC_TOKEN = "sim-plc-token"
@@ -1364,16 +1364,6 @@ async def soak(options: SoakOptions) -> tuple[SoakFigures, Path | None]:
     return fig, workdir
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
-        raise argparse.ArgumentTypeError(f"must be a probability 0..1, got {text}")
-    return value
-
-
 def _cmd_soak(args: argparse.Namespace) -> int:
     options = SoakOptions(
         cycles=args.cycles, seed=args.seed, kill_prob=args.kill_prob, fault_prob=args.fault_prob,
@@ -1424,21 +1414,21 @@ def add_soak_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
     )
     p.add_argument(
         "--kill-prob",
-        type=_probability,
+        type=probability,
         default=0.1,
         metavar="P",
         help="chance per cycle of a SIGKILL of the service (default 0.1)",
     )
     p.add_argument(
         "--fault-prob",
-        type=_probability,
+        type=probability,
         default=0.3,
         metavar="P",
         help="chance per cycle of an injected fault (default 0.3)",
     )
     p.add_argument(
         "--reject-prob",
-        type=_probability,
+        type=probability,
         default=0.3,
         metavar="P",
         help="chance per cycle of a part deviating beyond tolerance (default 0.3)",
